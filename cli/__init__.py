@@ -1,0 +1,1 @@
+"""onepose_jax.cli."""
