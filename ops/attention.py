@@ -32,7 +32,9 @@ def _check_mask(mask: Array | None, expected: tuple[int, ...], name: str) -> Non
         raise ValueError(f"{name} must have shape {list(expected)} ([*B, length]), got {list(mask.shape)}")
 
 
-def masked_softmax(x: Float[Array, "..."], mask: Bool[Array, "..."] | None, axis: int) -> Float[Array, "..."]:
+def masked_softmax(
+    x: Float[Array, "*shape"], mask: Bool[Array, "*shape"] | None, axis: int
+) -> Float[Array, "*shape"]:
     """Softmax over `axis` where entries with mask False are excluded (weight exactly 0).
 
     `mask` broadcasts against `x`. A slice whose entries are all masked gets all zeros (not NaN), and the

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
 from onepose_jax.ops.attention import full_attention, linear_attention, masked_softmax
 
 SIZES = [(1, 7, 5, 2, 4), (2, 16, 23, 4, 8), (3, 1, 9, 1, 16), (1, 40, 40, 8, 8)]
@@ -43,8 +42,8 @@ def _torch_full_attention(q, k, v, kv_mask=None):
     return torch.einsum("nlsh,nshd->nlhd", a, v).numpy()
 
 
-def _qkv(rng, n, l, s, h, d, scale=1.0):
-    q = (rng.standard_normal((n, l, h, d)) * scale).astype(np.float32)
+def _qkv(rng, n, nl, s, h, d, scale=1.0):
+    q = (rng.standard_normal((n, nl, h, d)) * scale).astype(np.float32)
     k = (rng.standard_normal((n, s, h, d)) * scale).astype(np.float32)
     v = (rng.standard_normal((n, s, h, d)) * scale).astype(np.float32)
     return q, k, v
@@ -63,10 +62,10 @@ def test_linear_attention_matches_torch(size):
 @pytest.mark.parametrize("size", SIZES)
 def test_linear_attention_masks_match_torch(size):
     pytest.importorskip("torch")
-    n, l, s, h, d = size
+    n, nl, s, h, d = size
     rng = np.random.default_rng(100 + sum(size))
     q, k, v = _qkv(rng, *size)
-    q_mask = rng.random((n, l)) < 0.7
+    q_mask = rng.random((n, nl)) < 0.7
     kv_mask = rng.random((n, s)) < 0.6
     kv_mask[:, 0] = True
     ours = np.asarray(linear_attention(q, k, v, q_mask, kv_mask))
@@ -111,7 +110,7 @@ def test_attention_dtype_follows_input():
 @pytest.mark.parametrize("size", SIZES)
 def test_full_attention_matches_torch(size):
     pytest.importorskip("torch")
-    n, l, s, h, d = size
+    n, nl, s, h, d = size
     rng = np.random.default_rng(200 + sum(size))
     q, k, v = _qkv(rng, *size)
     kv_mask = rng.random((n, s)) < 0.6
