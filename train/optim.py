@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 import optax
-
 from onepose_jax.train.config import OptimConfig
 
 
