@@ -3,10 +3,9 @@
 import numpy as np
 import pytest
 import trimesh
+from onepose_jax.eval import metrics as M
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
-
-from onepose_jax.eval import metrics as M
 
 K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
 
@@ -199,7 +198,9 @@ def test_accuracy_fractions_at_known_offsets():
 
 def test_completeness_of_half_a_square():
     # a 1 m square in z=0; reconstruction covers x < 0.5 densely (0.5 mm grid) -> about half is complete
-    mesh = trimesh.Trimesh(vertices=[[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], faces=[[0, 1, 2], [0, 2, 3]])
+    mesh = trimesh.Trimesh(
+        vertices=[[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], faces=[[0, 1, 2], [0, 2, 3]]
+    )
     g = np.arange(0.0, 0.5, 0.0005)
     gy = np.arange(0.0, 1.0 + 1e-9, 0.0005)
     pts = np.stack(np.meshgrid(g, gy, [0.0], indexing="ij"), -1).reshape(-1, 3)
@@ -210,7 +211,11 @@ def test_completeness_of_half_a_square():
     assert comp == M.point_cloud_completeness(pts, mesh, thresholds_mm=(1.0, 5.0), num_samples=20000, seed=3)
     # perfect reconstruction of the same seeded samples is complete
     samples = M.sample_surface(mesh, 5000, seed=7)
-    assert M.point_cloud_completeness(samples, mesh, num_samples=5000, seed=7) == {1.0: 1.0, 3.0: 1.0, 5.0: 1.0}
+    assert M.point_cloud_completeness(samples, mesh, num_samples=5000, seed=7) == {
+        1.0: 1.0,
+        3.0: 1.0,
+        5.0: 1.0,
+    }
 
 
 def test_surface_samples_are_area_uniform():
