@@ -1,0 +1,104 @@
+"""Test helper: load a fixture's torch state_dict into an NNX model by the naming rule.
+
+Uses `onepose_jax.nets.convert.load_state_dict` when the converter exists; otherwise a minimal copy of the
+rule (Linear/conv weight -> kernel transposed, norm weight -> scale, running_mean/var -> mean/var,
+num_batches_tracked dropped), requiring exact key and shape equality.
+"""
+
+from __future__ import annotations
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+_RENAME = {"kernel": "weight", "scale": "weight", "mean": "running_mean", "var": "running_var"}
+
+
+def fixture_state_dict(path) -> dict[str, np.ndarray]:
+    """The `sd/*` arrays of a weights fixture, keyed by torch name."""
+    z = np.load(path)
+    return {k[3:]: z[k] for k in z.files if k.startswith("sd/")}
+
+
+def fixture_config(path) -> dict:
+    """The reference constructor config recorded in a fixture's meta."""
+    return json.loads(str(np.load(path)["meta"]))["config"]
+
+
+def _to_ours(name: str, value: np.ndarray) -> np.ndarray:
+    if name == "kernel" and value.ndim == 4:
+        return np.transpose(value, (2, 3, 1, 0))  # OIHW -> HWIO
+    if name == "kernel" and value.ndim == 2:
+        return value.T  # [out, in] -> [in, out]
+    return value
+
+
+def _load_by_rule(model: nnx.Module, sd: dict[str, np.ndarray]) -> None:
+    sd = {k.removeprefix("matcher."): v for k, v in sd.items() if not k.endswith("num_batches_tracked")}
+    seen, problems = set(), []
+    for path, var in nnx.iter_graph(model):
+        if not isinstance(var, (nnx.Param, nnx.BatchStat)):
+            continue
+        key = ".".join(str(p) for p in path[:-1] + (_RENAME.get(path[-1], path[-1]),))
+        seen.add(key)
+        if key not in sd:
+            problems.append(f"missing in state_dict: {key}")
+            continue
+        new = _to_ours(path[-1], np.asarray(sd[key], np.float32))
+        if new.shape != var.get_value().shape:
+            problems.append(f"shape mismatch {key}: ours {var.get_value().shape}, torch (converted) {new.shape}")
+            continue
+        var.set_value(jnp.asarray(new))
+    problems += [f"unexpected in state_dict: {k}" for k in sorted(set(sd) - seen)]
+    if problems:
+        raise ValueError("state_dict does not fit the model:\n" + "\n".join(problems))
+
+
+def load_into(model: nnx.Module, sd: dict[str, np.ndarray]) -> nnx.Module:
+    """Load `sd` (torch names and layouts) into `model` in place and return it."""
+    try:
+        from onepose_jax.nets.convert import load_state_dict
+    except ImportError:
+        _load_by_rule(model, sd)
+    else:
+        load_state_dict(model, sd)
+    return model
+
+
+class Fixture:
+    """One fixture file: arrays by name plus the per-array `fp64_dev` noise level from its meta."""
+
+    def __init__(self, path):
+        self.z = np.load(path)
+        self.meta = json.loads(str(self.z["meta"]))
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.z[name]
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.z.files
+
+    def tol(self, name: str) -> float:
+        """README tolerance: atol = max(1e-5 * max|ref|, 10 * fp64_dev)."""
+        ref = self.z[name]
+        dev = self.meta["arrays"][name].get("fp64_dev", 0.0)
+        dev = 0.0 if not isinstance(dev, (int, float)) else float(dev)
+        return max(1e-5 * float(np.max(np.abs(ref))), 10.0 * dev)
+
+    def check(self, name: str, ours, transform=None) -> None:
+        """Assert `ours` matches array `name` within its README tolerance (shape must match exactly)."""
+        ref = self.z[name]
+        ours = np.asarray(ours)
+        if transform is not None:
+            ref = transform(ref)
+        assert ours.shape == ref.shape, f"{name}: shape {ours.shape} != reference {ref.shape}"
+        err = float(np.max(np.abs(ours.astype(np.float64) - ref.astype(np.float64)))) if ref.size else 0.0
+        tol = self.tol(name)
+        assert err <= tol, f"{name}: max|diff| {err:.3g} > tol {tol:.3g}"
+
+
+def nchw_to_nhwc(x: np.ndarray) -> np.ndarray:
+    """[B, C, H, W] -> [B, H, W, C]."""
+    return np.transpose(x, (0, 2, 3, 1))
