@@ -1,0 +1,473 @@
+"""The OnePose capture layout (SPEC 5): atomic writers, validating readers, natural sort.
+
+```
+<object>/box3d_corners.txt      8x3 box corners in the object frame (m)
+<object>/<sequence>/color/<i>.png          crop around the projected box (512x512 OnePose, 256 LINEMOD)
+                    intrin_ba/<i>.txt      3x3 K_crop (np.savetxt)
+                    poses_ba/<i>.txt       4x4 T_cam_obj, object -> camera, metres
+                    [color_full/<i>.png, intrin/<i>.txt (full-image K), reproj_box/<i>.txt (8x2, full image),
+                     any per-frame extra folder such as depth/ or mask/]
+```
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+BOX_FILE = "box3d_corners.txt"
+COLOR, INTRIN_CROP, POSES = "color", "intrin_ba", "poses_ba"
+COLOR_FULL, INTRIN_FULL, REPROJ_BOX = "color_full", "intrin", "reproj_box"
+INTRINSICS_TXT = "intrinsics.txt"
+IMAGE_EXTS = (".png", ".jpg", ".jpeg")
+#: Max |R R^T - I| and |det R - 1| accepted for a rigid pose (float32-saved poses pass; a scaled one does not).
+RIGID_TOL = 1e-4
+
+
+class CaptureError(ValueError):
+    """A capture file is missing, unreadable or inconsistent; the message names the file and the problem."""
+
+
+def natural_key(name: str) -> tuple:
+    """Sort key ordering digit runs by value ("2.png" < "10.png"), ties broken by the plain string."""
+    parts = re.split(r"(\d+)", name)
+    # re.split with one group alternates text, digits, text, ...: position parity gives the type
+    return tuple(int(p) if i % 2 else p for i, p in enumerate(parts)) + (name,)
+
+
+def natural_sorted(names: Iterable[str]) -> list[str]:
+    """``names`` in natural order."""
+    return sorted(names, key=natural_key)
+
+
+# ----------------------------------------------------------------------------------------------- validation
+
+
+def check_intrinsics(K: np.ndarray, where: str | Path) -> np.ndarray:
+    """K [3, 3] float64 with positive focal lengths and last row (0, 0, 1), else CaptureError naming ``where``."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise CaptureError(f"{where}: intrinsics must be 3x3, got shape {K.shape}")
+    if not np.all(np.isfinite(K)):
+        raise CaptureError(f"{where}: intrinsics contain non-finite values")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise CaptureError(f"{where}: non-positive focal length fx={K[0, 0]}, fy={K[1, 1]}")
+    if np.abs(K[2] - [0.0, 0.0, 1.0]).max() > 1e-9 or abs(K[1, 0]) > 1e-9:
+        raise CaptureError(f"{where}: not an upper-triangular camera matrix with last row 0 0 1: {K.tolist()}")
+    return K
+
+
+def check_pose(T: np.ndarray, where: str | Path, tol: float = RIGID_TOL) -> np.ndarray:
+    """T [4, 4] float64 rigid (orthonormal R, det +1, last row 0 0 0 1), else CaptureError naming ``where``."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise CaptureError(f"{where}: pose must be 4x4, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise CaptureError(f"{where}: pose contains non-finite values")
+    if np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > tol:
+        raise CaptureError(f"{where}: pose last row must be 0 0 0 1, got {T[3].tolist()}")
+    R = T[:3, :3]
+    ortho = np.abs(R @ R.T - np.eye(3)).max()
+    if ortho > tol:
+        raise CaptureError(f"{where}: rotation is not orthonormal (max |R R^T - I| = {ortho:.3g} > {tol:g})")
+    det = np.linalg.det(R)
+    if abs(det - 1.0) > tol:
+        raise CaptureError(f"{where}: rotation has determinant {det:.6g}, not +1 (a reflection?)")
+    return T
+
+
+def check_box_corners(corners: np.ndarray, where: str | Path) -> np.ndarray:
+    """Box corners [8, 3] float64 (finite), else CaptureError naming ``where``."""
+    c = np.asarray(corners, dtype=np.float64)
+    if c.shape != (8, 3):
+        raise CaptureError(f"{where}: box corners must be 8x3, got shape {c.shape}")
+    if not np.all(np.isfinite(c)):
+        raise CaptureError(f"{where}: box corners contain non-finite values")
+    return c
+
+
+def box_corners_from_extents(extents: np.ndarray) -> np.ndarray:
+    """Corners [8, 3] of the box ``±extents/2`` (object frame, m) in the reference's order.
+
+    Order of ``parse_scanned_data.py:get_bbox3d``: y = -, -, -, -, +, +, +, +; within each half
+    (x, z) = (-,-), (+,-), (+,+), (-,+).
+    """
+    e = np.asarray(extents, dtype=np.float64).reshape(-1)
+    if e.shape != (3,) or not np.all(np.isfinite(e)) or np.any(e <= 0):
+        raise ValueError(f"box extents must be 3 positive numbers, got {extents!r}")
+    signs = np.array(
+        [[-1, -1, -1], [1, -1, -1], [1, -1, 1], [-1, -1, 1], [-1, 1, -1], [1, 1, -1], [1, 1, 1], [-1, 1, 1]],
+        dtype=np.float64,
+    )
+    return signs * e * 0.5
+
+
+def _load_matrix(path: Path, shape: tuple[int, int], what: str) -> np.ndarray:
+    try:
+        m = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except (OSError, ValueError) as e:
+        raise CaptureError(f"{path}: cannot read {what}: {e}") from None
+    if m.shape != shape:
+        raise CaptureError(f"{path}: {what} must be {shape[0]}x{shape[1]}, got shape {m.shape}")
+    return m
+
+
+_PNG_SIG = b"\x89PNG\r\n\x1a\n"
+
+
+def check_image_file(path: Path, decode: bool = False) -> None:
+    """CaptureError unless ``path`` is a PNG/JPEG (header check, or a full decode when ``decode``)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(24)
+    except OSError as e:
+        raise CaptureError(f"{path}: cannot read image: {e}") from None
+    is_png = head[:8] == _PNG_SIG and head[12:16] == b"IHDR"
+    is_jpg = head[:3] == b"\xff\xd8\xff"
+    if not (is_png or is_jpg):
+        raise CaptureError(f"{path}: not a PNG or JPEG image (bad header)")
+    if is_png and (int.from_bytes(head[16:20], "big") == 0 or int.from_bytes(head[20:24], "big") == 0):
+        raise CaptureError(f"{path}: PNG header gives an empty image")
+    if decode and cv2.imread(str(path), cv2.IMREAD_UNCHANGED) is None:
+        raise CaptureError(f"{path}: image cannot be decoded (truncated or corrupt)")
+
+
+# -------------------------------------------------------------------------------------------------- writing
+
+
+def _atomic_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to a temporary file beside ``path``, then rename it over ``path``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _atomic_savetxt(path: Path, array: np.ndarray) -> None:
+    # np.savetxt's default "%.18e" round-trips float64 exactly
+    import io
+
+    buf = io.StringIO()
+    np.savetxt(buf, np.asarray(array, dtype=np.float64))
+    _atomic_bytes(path, buf.getvalue().encode())
+
+
+def _atomic_png(path: Path, image: np.ndarray) -> None:
+    ok, enc = cv2.imencode(".png", image)
+    if not ok:
+        raise ValueError(f"{path}: cv2 cannot encode an image of shape {image.shape}, dtype {image.dtype}")
+    _atomic_bytes(path, enc.tobytes())
+
+
+def _check_image_array(image: np.ndarray, what: str) -> np.ndarray:
+    image = np.asarray(image)
+    if image.ndim not in (2, 3) or image.size == 0 or (image.ndim == 3 and image.shape[2] not in (1, 3, 4)):
+        raise ValueError(f"{what} must be [H, W] or [H, W, 1|3|4], got shape {image.shape}")
+    if image.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"{what} must be uint8 or uint16 for PNG, got {image.dtype}")
+    return image
+
+
+def _frame_name(index: int | str) -> str:
+    name = str(index)
+    if not name or "/" in name or "\\" in name or name.startswith("."):
+        raise ValueError(f"frame index must be an int or a plain file stem, got {index!r}")
+    return name
+
+
+def write_box(obj_dir: str | Path, corners: np.ndarray) -> Path:
+    """Write ``<obj_dir>/box3d_corners.txt`` from corners [8, 3] (object frame, m); returns the path."""
+    path = Path(obj_dir) / BOX_FILE
+    _atomic_savetxt(path, check_box_corners(corners, path))
+    return path
+
+
+def write_extra(path: Path, value: np.ndarray) -> Path:
+    """Write one extra per-frame array: uint8/uint16 -> PNG, bool -> PNG 0/255, other dtypes -> exact .npy.
+
+    ``path`` is given without suffix; returns the written path.
+    """
+    value = np.asarray(value)
+    if value.dtype == np.bool_:
+        value = value.astype(np.uint8) * 255
+    if value.dtype in (np.uint8, np.uint16):
+        out = path.with_name(path.name + ".png")
+        _atomic_png(out, _check_image_array(value, str(out)))
+    else:
+        import io
+
+        out = path.with_name(path.name + ".npy")
+        buf = io.BytesIO()
+        np.save(buf, value, allow_pickle=False)
+        _atomic_bytes(out, buf.getvalue())
+    return out
+
+
+def write_frame(
+    seq_dir: str | Path,
+    index: int | str,
+    image_crop: np.ndarray,
+    K_crop: np.ndarray,
+    T_cam_obj: np.ndarray,
+    *,
+    image_full: np.ndarray | None = None,
+    K_full: np.ndarray | None = None,
+    reproj_box: np.ndarray | None = None,
+    extras: Mapping[str, np.ndarray] | None = None,
+) -> None:
+    """Write one frame of a sequence; every file atomically, all inputs validated before anything is written.
+
+    image_crop: [h, w(, 3)] uint8/uint16 (3 channels in OpenCV BGR order) -> color/<i>.png;
+    K_crop [3, 3] -> intrin_ba/<i>.txt; T_cam_obj [4, 4] object -> camera (m) -> poses_ba/<i>.txt;
+    image_full -> color_full/<i>.png; K_full [3, 3] -> intrin/<i>.txt; reproj_box [8, 2] full-image
+    pixels -> reproj_box/<i>.txt; extras: folder -> array, written by ``write_extra`` as <folder>/<i>.png|.npy.
+    """
+    seq = Path(seq_dir)
+    name = _frame_name(index)
+    image_crop = _check_image_array(image_crop, "image_crop")
+    K_crop = check_intrinsics(K_crop, "K_crop")
+    T_cam_obj = check_pose(T_cam_obj, "T_cam_obj")
+    if image_full is not None:
+        image_full = _check_image_array(image_full, "image_full")
+    if K_full is not None:
+        K_full = check_intrinsics(K_full, "K_full")
+    if reproj_box is not None:
+        reproj_box = np.asarray(reproj_box, dtype=np.float64)
+        if reproj_box.shape != (8, 2):
+            raise ValueError(f"reproj_box must be [8, 2], got {reproj_box.shape}")
+    reserved = {COLOR, INTRIN_CROP, POSES, COLOR_FULL, INTRIN_FULL, REPROJ_BOX}
+    for folder in extras or {}:
+        if folder in reserved or not re.fullmatch(r"[A-Za-z0-9_\-]+", folder):
+            raise ValueError(f"extra folder name {folder!r} is reserved or not a plain folder name")
+
+    _atomic_png(seq / COLOR / f"{name}.png", image_crop)
+    _atomic_savetxt(seq / INTRIN_CROP / f"{name}.txt", K_crop)
+    _atomic_savetxt(seq / POSES / f"{name}.txt", T_cam_obj)
+    if image_full is not None:
+        _atomic_png(seq / COLOR_FULL / f"{name}.png", image_full)
+    if K_full is not None:
+        _atomic_savetxt(seq / INTRIN_FULL / f"{name}.txt", K_full)
+    if reproj_box is not None:
+        _atomic_savetxt(seq / REPROJ_BOX / f"{name}.txt", reproj_box)
+    for folder, value in (extras or {}).items():
+        write_extra(seq / folder / name, value)
+
+
+def write_intrinsics_txt(seq_dir: str | Path, K: np.ndarray) -> Path:
+    """Write ``intrinsics.txt`` ("fx: ..\\nfy: ..\\ncx: ..\\ncy: ..") of the full frames; returns the path."""
+    path = Path(seq_dir) / INTRINSICS_TXT
+    K = check_intrinsics(K, path)
+    fx, fy, cx, cy = (float(v) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    text = f"fx: {fx!r}\nfy: {fy!r}\ncx: {cx!r}\ncy: {cy!r}"  # repr: exact float round trip
+    _atomic_bytes(path, text.encode())
+    return path
+
+
+# -------------------------------------------------------------------------------------------------- reading
+
+
+def read_intrinsics_txt(path: str | Path) -> np.ndarray:
+    """K [3, 3] from an ``intrinsics.txt`` with lines ``fx: v``, ``fy: v``, ``cx: v``, ``cy: v``."""
+    path = Path(path)
+    try:
+        lines = path.read_text().splitlines()
+    except OSError as e:
+        raise CaptureError(f"{path}: cannot read intrinsics: {e}") from None
+    vals: dict[str, float] = {}
+    for n, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        key, sep, val = line.partition(":")
+        try:
+            if not sep:
+                raise ValueError("no ':'")
+            vals[key.strip()] = float(val)
+        except ValueError:
+            raise CaptureError(f"{path}:{n}: expected 'name: number', got {line!r}") from None
+    missing = [k for k in ("fx", "fy", "cx", "cy") if k not in vals]
+    if missing:
+        raise CaptureError(f"{path}: missing {', '.join(missing)}")
+    K = np.array([[vals["fx"], 0.0, vals["cx"]], [0.0, vals["fy"], vals["cy"]], [0.0, 0.0, 1.0]])
+    return check_intrinsics(K, path)
+
+
+def _stems(folder: Path, exts: tuple[str, ...]) -> dict[str, Path]:
+    return {p.stem: p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in exts}
+
+
+def _check_same_frames(names: list[str], folder: Path, found: dict[str, Path], exact: bool) -> None:
+    missing = [n for n in names if n not in found]
+    extra = natural_sorted(set(found) - set(names)) if exact else []
+    if missing or extra:
+        parts = []
+        if missing:
+            parts.append(f"missing frames {missing[:10]}{' ...' if len(missing) > 10 else ''}")
+        if extra:
+            parts.append(f"extra frames {extra[:10]}{' ...' if len(extra) > 10 else ''}")
+        raise CaptureError(f"{folder}: frame set differs from {COLOR}/: {'; '.join(parts)}")
+
+
+@dataclass(frozen=True)
+class Sequence:
+    """One sequence of the OnePose layout, frames in natural order.
+
+    names: frame stems; image_paths: color/ crops; K_crop [n, 3, 3]; T_cam_obj [n, 4, 4] (object -> camera, m);
+    K_full [n, 3, 3] or None (intrin/, else intrinsics.txt broadcast); full_image_paths (color_full/) or None;
+    reproj_box [n, 8, 2] full-image pixels or None; extra_paths: folder -> per-frame files.
+    """
+
+    path: Path
+    names: tuple[str, ...]
+    image_paths: tuple[Path, ...]
+    K_crop: np.ndarray
+    T_cam_obj: np.ndarray
+    K_full: np.ndarray | None = None
+    full_image_paths: tuple[Path, ...] | None = None
+    reproj_box: np.ndarray | None = None
+    extra_paths: dict[str, tuple[Path, ...]] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+
+def read_sequence(
+    seq_dir: str | Path,
+    *,
+    extras: Iterable[str] = (),
+    decode_images: bool = False,
+    rigid_tol: float = RIGID_TOL,
+) -> Sequence:
+    """Read and validate a sequence folder; raises CaptureError naming the file and the problem.
+
+    color/, intrin_ba/ and poses_ba/ must hold the same frames. Optional color_full/, intrin/, reproj_box/ and
+    the requested ``extras`` folders must hold every frame (they may hold more, e.g. all video frames).
+    Images get a header check (a full decode with ``decode_images``). An ``intrin/`` that is the same folder
+    as ``intrin_ba/`` (the reference's symlink for un-refined captures) is not taken as full-image K.
+    """
+    seq = Path(seq_dir)
+    color = seq / COLOR
+    if not color.is_dir():
+        raise CaptureError(f"{color}: missing image folder")
+    images = _stems(color, IMAGE_EXTS)
+    if not images:
+        raise CaptureError(f"{color}: empty sequence (no .png/.jpg images)")
+    names = natural_sorted(images)
+    found = {}
+    for folder, exts in ((INTRIN_CROP, (".txt",)), (POSES, (".txt",))):
+        d = seq / folder
+        if not d.is_dir():
+            raise CaptureError(f"{d}: missing folder")
+        found[folder] = _stems(d, exts)
+        _check_same_frames(names, d, found[folder], exact=True)
+    for n in names:
+        check_image_file(images[n], decode_images)
+    K_crop = np.stack([check_intrinsics(_load_matrix(p, (3, 3), "intrinsics"), p)
+                       for p in (found[INTRIN_CROP][n] for n in names)])
+    T = np.stack([check_pose(_load_matrix(p, (4, 4), "pose"), p, rigid_tol)
+                  for p in (found[POSES][n] for n in names)])
+
+    K_full = None
+    d = seq / INTRIN_FULL
+    if d.is_dir() and not os.path.samefile(d, seq / INTRIN_CROP):
+        f = _stems(d, (".txt",))
+        _check_same_frames(names, d, f, exact=False)
+        K_full = np.stack([check_intrinsics(_load_matrix(f[n], (3, 3), "intrinsics"), f[n]) for n in names])
+    elif (seq / INTRINSICS_TXT).is_file():
+        K_full = np.broadcast_to(read_intrinsics_txt(seq / INTRINSICS_TXT), (len(names), 3, 3)).copy()
+
+    full_paths = None
+    d = seq / COLOR_FULL
+    if d.is_dir():
+        f = _stems(d, IMAGE_EXTS)
+        _check_same_frames(names, d, f, exact=False)
+        for n in names:
+            check_image_file(f[n], decode_images)
+        full_paths = tuple(f[n] for n in names)
+
+    reproj = None
+    d = seq / REPROJ_BOX
+    if d.is_dir():
+        f = _stems(d, (".txt",))
+        _check_same_frames(names, d, f, exact=False)
+        reproj = np.stack([_load_matrix(f[n], (8, 2), "reprojected box") for n in names])
+
+    extra_paths = {}
+    for folder in extras:
+        d = seq / folder
+        if not d.is_dir():
+            raise CaptureError(f"{d}: missing extra folder")
+        f = _stems(d, IMAGE_EXTS + (".npy",))
+        _check_same_frames(names, d, f, exact=False)
+        extra_paths[folder] = tuple(f[n] for n in names)
+
+    return Sequence(seq, tuple(names), tuple(images[n] for n in names), K_crop, T,
+                     K_full, full_paths, reproj, extra_paths)
+
+
+def read_extra(path: str | Path) -> np.ndarray:
+    """Array of one extra per-frame file: PNG read unchanged (uint8/uint16), or .npy."""
+    path = Path(path)
+    if path.suffix == ".npy":
+        try:
+            return np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as e:
+            raise CaptureError(f"{path}: cannot read array: {e}") from None
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise CaptureError(f"{path}: image cannot be decoded")
+    return img
+
+
+def read_box(obj_dir: str | Path) -> np.ndarray:
+    """Box corners [8, 3] from ``<obj_dir>/box3d_corners.txt``."""
+    path = Path(obj_dir) / BOX_FILE
+    if not path.is_file():
+        raise CaptureError(f"{path}: missing box corners file")
+    try:
+        c = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except ValueError as e:
+        raise CaptureError(f"{path}: cannot read box corners: {e}") from None
+    return check_box_corners(c, path)
+
+
+@dataclass(frozen=True)
+class ObjectCapture:
+    """One object folder: box corners [8, 3] (object frame, m) and its sequence folders in natural order
+    (those holding a ``color/`` folder; by convention the first maps, the last is the test sequence)."""
+
+    path: Path
+    box_corners: np.ndarray
+    sequence_dirs: tuple[Path, ...]
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+    def sequence(self, i: int, **kwargs) -> Sequence:
+        """The i-th sequence (negative counts from the end), read by ``read_sequence(**kwargs)``."""
+        return read_sequence(self.sequence_dirs[i], **kwargs)
+
+
+def read_object(obj_dir: str | Path) -> ObjectCapture:
+    """Read an object folder: box corners and the natural-sorted sequence folders (sequences are read lazily)."""
+    obj = Path(obj_dir)
+    if not obj.is_dir():
+        raise CaptureError(f"{obj}: object folder does not exist")
+    corners = read_box(obj)
+    seqs = [p.name for p in obj.iterdir() if p.is_dir() and (p / COLOR).is_dir()]
+    if not seqs:
+        raise CaptureError(f"{obj}: no sequence folders (subfolders with a {COLOR}/ folder)")
+    return ObjectCapture(obj, corners, tuple(obj / s for s in natural_sorted(seqs)))
