@@ -78,6 +78,8 @@ class TrainConfig:
         checkpoint by `best_metric` (from the validation callback) is kept in addition.
     val_every: run the validation callback every this many steps (0 = never).
     prefetch: host batches prepared ahead by the background thread.
+    train_mode: split the model in train mode (BatchNorm on batch statistics, its running
+        statistics updated and checkpointed); False trains with frozen (eval-mode) norms.
     """
 
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -96,6 +98,7 @@ class TrainConfig:
     progress: bool = True
     tensorboard: bool = True
     async_checkpointing: bool = True
+    train_mode: bool = True
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "epochs", "log_every", "ckpt_every", "keep_last", "prefetch"):

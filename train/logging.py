@@ -1,0 +1,139 @@
+"""Run logging: metrics.jsonl (one line per log step), optional TensorBoard, a tqdm bar.
+
+Only process 0 writes. Each JSONL line: {"step", "time" (s since the run started in this
+process), "samples_per_s", "lr", "grad_norm", "loss", <loss terms>...}; validation lines carry
+{"step", "time", "val/<name>": ...}. On resume the lines past the restored step (written by the
+killed run after its last checkpoint) are dropped, so the file reads as one uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from onepose_jax.train.checkpoint import atomic_write_text
+
+
+def _summary_writer(logdir: Path) -> Any | None:
+    """A TensorBoard SummaryWriter if tensorboardX or torch's tensorboard is importable, else None."""
+    try:
+        from tensorboardX import SummaryWriter  # type: ignore[import-not-found]
+    except ImportError:
+        try:
+            from torch.utils.tensorboard import SummaryWriter  # type: ignore[import-not-found]
+        except ImportError:
+            return None
+    return SummaryWriter(str(logdir))
+
+
+def truncate_jsonl(path: str | os.PathLike, *, max_step: int) -> None:
+    """Keep only the lines of a metrics file whose "step" is <= max_step (atomic rewrite)."""
+    path = Path(path)
+    if not path.exists():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            # a line cut by SIGKILL mid-write: drop it
+            continue
+        if int(rec.get("step", -1)) <= max_step:
+            kept.append(line)
+    atomic_write_text(path, "".join(k + "\n" for k in kept))
+
+
+def _finite(v: float) -> float | None:
+    return v if math.isfinite(v) else None
+
+
+class RunLogger:
+    """Writes metrics of the steps the loop logs; a no-op on processes other than 0.
+
+    total_steps/start_step size the progress bar (ETA from tqdm's rate); progress=False hides it.
+    """
+
+    def __init__(
+        self,
+        workdir: str | os.PathLike,
+        *,
+        total_steps: int,
+        start_step: int,
+        progress: bool,
+        tensorboard: bool,
+        enabled: bool = True,
+    ) -> None:
+        self.enabled = enabled
+        self.path = Path(workdir) / "metrics.jsonl"
+        self.t0 = time.perf_counter()
+        self._file = None
+        self._tb = None
+        self._bar = None
+        if not enabled:
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        truncate_jsonl(self.path, max_step=start_step)
+        self._file = open(self.path, "a")
+        if tensorboard:
+            self._tb = _summary_writer(Path(workdir) / "tensorboard")
+        if progress:
+            from tqdm.auto import tqdm
+
+            self._bar = tqdm(total=total_steps, initial=start_step, unit="step", dynamic_ncols=True)
+
+    @property
+    def has_tensorboard(self) -> bool:
+        """Whether a TensorBoard writer is active."""
+        return self._tb is not None
+
+    def _write(self, record: dict[str, Any]) -> None:
+        self._file.write(json.dumps(record) + "\n")
+        self._file.flush()
+
+    def log_train(self, step: int, metrics: dict[str, float], *, samples_per_s: float) -> None:
+        """One training line for update `step` (metrics: loss, terms, lr, grad_norm)."""
+        if not self.enabled:
+            return
+        rec = {"step": step, "time": round(time.perf_counter() - self.t0, 4), "samples_per_s": samples_per_s}
+        rec.update({k: _finite(float(v)) for k, v in metrics.items()})
+        self._write(rec)
+        if self._tb is not None:
+            for k, v in metrics.items():
+                self._tb.add_scalar(f"train/{k}", float(v), step)
+            self._tb.add_scalar("train/samples_per_s", samples_per_s, step)
+        if self._bar is not None:
+            self._bar.set_postfix(loss=f"{float(metrics['loss']):.4g}", sps=f"{samples_per_s:.1f}", refresh=False)
+
+    def log_val(self, step: int, metrics: dict[str, float]) -> None:
+        """One validation line: the callback's metrics prefixed with 'val/'."""
+        if not self.enabled:
+            return
+        rec = {"step": step, "time": round(time.perf_counter() - self.t0, 4)}
+        rec.update({f"val/{k}": _finite(float(v)) for k, v in metrics.items()})
+        self._write(rec)
+        if self._tb is not None:
+            for k, v in metrics.items():
+                self._tb.add_scalar(f"val/{k}", float(v), step)
+
+    def advance(self, n: int = 1) -> None:
+        """Move the progress bar by n steps."""
+        if self._bar is not None:
+            self._bar.update(n)
+
+    def close(self) -> None:
+        """Flush and close every sink."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+        if self._tb is not None:
+            self._tb.close()
+            self._tb = None
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
