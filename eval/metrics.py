@@ -219,13 +219,38 @@ def _closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.nda
     return out
 
 
-def point_mesh_distance(points: np.ndarray, mesh: trimesh.Trimesh, chunk: int = 2048) -> np.ndarray:
+def _nearest_on_class(points, upper, tri, tree, r_class, max_pairs):
+    """Minimum exact distance [P] from points [P, 3] to the triangles of one radius class (inf if none reach)."""
+    lists = tree.query_ball_point(points, upper + r_class * (1 + 1e-9) + 1e-12)
+    counts = np.array([len(x) for x in lists])
+    if counts.sum() > max_pairs and len(points) > 1:  # keep the pair arrays bounded in memory
+        half = len(points) // 2
+        return np.concatenate(
+            [
+                _nearest_on_class(points[:half], upper[:half], tri, tree, r_class, max_pairs),
+                _nearest_on_class(points[half:], upper[half:], tri, tree, r_class, max_pairs),
+            ]
+        )
+    best = np.full(len(points), np.inf)
+    if counts.sum() == 0:
+        return best
+    pt_idx = np.repeat(np.arange(len(points)), counts)
+    tri_idx = np.concatenate([np.asarray(x, dtype=np.int64) for x in lists])
+    p = points[pt_idx]
+    closest = _closest_on_triangles(p, tri[tri_idx, 0], tri[tri_idx, 1], tri[tri_idx, 2])
+    np.minimum.at(best, pt_idx, np.linalg.norm(closest - p, axis=1))
+    return best
+
+
+def point_mesh_distance(points: np.ndarray, mesh: trimesh.Trimesh, max_pairs: int = 4_000_000) -> np.ndarray:
     """Exact Euclidean distance from each point [N, 3] to the triangle surface of `mesh`; returns [N].
 
-    Exact, not sampled: the distance to the nearest vertex bounds the answer from above, so only
-    triangles whose bounding sphere (centroid, radius) reaches within that bound can hold the
-    closest point; those are tested with the exact point-triangle distance. Zero-area faces are
-    ignored (their edges belong to neighbouring faces or are measure zero).
+    Exact, not sampled: the distance to the nearest mesh vertex bounds the answer from above, so
+    only triangles whose bounding sphere (centroid, radius) reaches within that bound can hold the
+    closest point; those are tested with the exact point-triangle distance. Triangles are grouped
+    by radius (factors of 2) so one large face does not widen the search for all the others.
+    `max_pairs` bounds the point-triangle pairs held at once. Zero-area faces are ignored (their
+    edges belong to neighbouring faces or are measure zero).
     """
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
@@ -235,27 +260,21 @@ def point_mesh_distance(points: np.ndarray, mesh: trimesh.Trimesh, chunk: int = 
         raise ValueError("mesh has no faces of non-zero area")
     if len(points) == 0:
         return np.zeros(0)
-    tri = np.asarray(mesh.vertices, dtype=np.float64)[faces]  # [F, 3, 3]
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    tri = vertices[faces]  # [F, 3, 3]
     centroids = tri.mean(axis=1)
     radii = np.linalg.norm(tri - centroids[:, None, :], axis=2).max(axis=1)
-    used_vertices = np.asarray(mesh.vertices, dtype=np.float64)[np.unique(faces)]
-    upper, _ = cKDTree(used_vertices).query(points, k=1)
-    centroid_tree = cKDTree(centroids)
-    r_max = float(radii.max())
-    out = np.empty(len(points))
-    for start in range(0, len(points), chunk):
-        sl = slice(start, start + chunk)
-        lists = centroid_tree.query_ball_point(points[sl], upper[sl] + r_max * (1 + 1e-9) + 1e-12)
-        counts = np.array([len(x) for x in lists])
-        pt_idx = np.repeat(np.arange(len(counts)), counts)
-        tri_idx = np.concatenate([np.asarray(x, dtype=np.int64) for x in lists])
-        p = points[sl][pt_idx]
-        closest = _closest_on_triangles(p, tri[tri_idx, 0], tri[tri_idx, 1], tri[tri_idx, 2])
-        dist = np.linalg.norm(closest - p, axis=1)
-        best = np.full(len(counts), np.inf)
-        np.minimum.at(best, pt_idx, dist)
-        out[sl] = best
-    return out
+    upper, _ = cKDTree(vertices[np.unique(faces)]).query(points, k=1)
+    # radius classes: floor(log2(r / r_max)), the smallest ones merged so there are at most 12
+    cls = np.clip(np.floor(np.log2(radii / radii.max())), -11, 0).astype(int)
+    best = np.full(len(points), np.inf)
+    for c in np.unique(cls):
+        members = np.flatnonzero(cls == c)
+        tree = cKDTree(centroids[members])
+        best = np.minimum(
+            best, _nearest_on_class(points, upper, tri[members], tree, float(radii[members].max()), max_pairs)
+        )
+    return best
 
 
 def sample_surface(mesh: trimesh.Trimesh, count: int, seed: int = 0) -> np.ndarray:

@@ -150,7 +150,23 @@ def _box_distance(p, half):
 def test_point_mesh_distance_is_exact_on_a_box():
     mesh = trimesh.creation.box((2.0, 2.0, 2.0))
     p = np.random.default_rng(0).uniform(-3, 3, (3000, 3))
-    np.testing.assert_allclose(M.point_mesh_distance(p, mesh, chunk=500), _box_distance(p, 1.0), atol=1e-12)
+    np.testing.assert_allclose(
+        M.point_mesh_distance(p, mesh, max_pairs=5000), _box_distance(p, 1.0), atol=1e-12
+    )
+
+
+def test_point_mesh_distance_with_mixed_triangle_sizes():
+    # a small cube (small faces) beside a large square plate (two big faces): the answer is the
+    # smaller of the two analytic distances
+    cube = trimesh.creation.box((0.2, 0.2, 0.2))
+    plate = trimesh.Trimesh(
+        vertices=[[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1]], faces=[[0, 1, 2], [0, 2, 3]]
+    )
+    mesh = trimesh.util.concatenate([cube, plate])
+    p = np.random.default_rng(2).uniform(-1.5, 1.5, (2000, 3))
+    to_plate = np.hypot(np.linalg.norm(np.maximum(np.abs(p[:, :2]) - 1.0, 0.0), axis=1), p[:, 2] + 1.0)
+    expected = np.minimum(_box_distance(p, 0.1), to_plate)
+    np.testing.assert_allclose(M.point_mesh_distance(p, mesh), expected, atol=1e-12)
 
 
 def test_point_triangle_regions():
@@ -197,17 +213,22 @@ def test_accuracy_fractions_at_known_offsets():
 
 
 def test_completeness_of_half_a_square():
-    # a 1 m square in z=0; reconstruction covers x < 0.5 densely (0.5 mm grid) -> about half is complete
+    # a 0.2 m square in z=0; the reconstruction is a 0.5 mm grid over x <= x_last (about half)
     mesh = trimesh.Trimesh(
-        vertices=[[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], faces=[[0, 1, 2], [0, 2, 3]]
+        vertices=[[0, 0, 0], [0.2, 0, 0], [0.2, 0.2, 0], [0, 0.2, 0]], faces=[[0, 1, 2], [0, 2, 3]]
     )
-    g = np.arange(0.0, 0.5, 0.0005)
-    gy = np.arange(0.0, 1.0 + 1e-9, 0.0005)
-    pts = np.stack(np.meshgrid(g, gy, [0.0], indexing="ij"), -1).reshape(-1, 3)
+    step = 0.0005
+    gx, gy = np.arange(0.0, 0.1, step), np.arange(0.0, 0.2 + 1e-9, step)
+    pts = np.stack(np.meshgrid(gx, gy, [0.0], indexing="ij"), -1).reshape(-1, 3)
+    x_last = gx[-1]
     comp = M.point_cloud_completeness(pts, mesh, thresholds_mm=(1.0, 5.0), num_samples=20000, seed=3)
-    # 20000 Bernoulli(0.5) samples have std 0.0035; the 1-5 mm band beyond x = 0.5 adds at most 0.005
-    assert abs(comp[1.0] - 0.5) < 0.015
-    assert comp[1.0] <= comp[5.0] < comp[1.0] + 0.015
+    # the same seeded samples: one beyond the last grid column is covered within k iff dx^2 + dy^2 < k^2
+    # with the nearest row at dy <= step / 2, which brackets the answer exactly
+    sx = M.sample_surface(mesh, 20000, seed=3)[:, 0]
+    for k in (1.0, 5.0):
+        r = k / 1000.0
+        assert np.mean(sx < x_last + np.sqrt(r**2 - (step / 2) ** 2)) <= comp[k] <= np.mean(sx < x_last + r)
+    assert abs(comp[1.0] - 0.5) < 0.03  # and it is about half
     assert comp == M.point_cloud_completeness(pts, mesh, thresholds_mm=(1.0, 5.0), num_samples=20000, seed=3)
     # perfect reconstruction of the same seeded samples is complete
     samples = M.sample_surface(mesh, 5000, seed=7)
