@@ -110,7 +110,7 @@ def make_train_step(
             grads = jax.tree.map(lambda g: g * inv, gsum)
             loss = lsum * inv
             terms = jax.tree.map(lambda t: t * inv, tsum)
-        grad_norm = optax.global_norm(grads)
+        grad_norm = optax.tree.norm(grads)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
         if mesh is not None:
