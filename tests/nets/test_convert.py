@@ -1,0 +1,199 @@
+"""convert: the naming rule on a mock NNX net (vs torch), error reports, full-size layouts, real models."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+from onepose_jax.nets.convert import (
+    ConversionError,
+    abstract_model,
+    convert_state_dict,
+    detect_model_kind,
+    load_state_dict,
+    strip_prefix,
+    to_torch_state_dict,
+    torch_layout,
+)
+
+# ------------------------------------------------------------------------------------------ mock network
+
+
+class Act(nnx.Module):
+    """Parameterless Sequential entry (a torch ReLU): keeps the list indices aligned with torch."""
+
+    def __call__(self, x):
+        return jax.nn.relu(x)
+
+
+class MockNet(nnx.Module):
+    """Follows the naming contract: Conv (non-square, with and without bias), BatchNorm, LayerNorm, Linear,
+    `nnx.List` with parameterless gaps at torch indices 2 and 1."""
+
+    def __init__(self, config=None, *, rngs: nnx.Rngs):
+        self.stem = nnx.List([nnx.Conv(2, 4, (3, 2), use_bias=False, padding="VALID", rngs=rngs),
+                              nnx.BatchNorm(4, use_running_average=True, rngs=rngs), Act(),
+                              nnx.Conv(4, 3, (1, 1), padding="VALID", rngs=rngs)])
+        self.head = nnx.List([nnx.Linear(3, 5, rngs=rngs), Act(), nnx.Linear(5, 6, rngs=rngs)])
+        self.norm = nnx.LayerNorm(6, epsilon=1e-5, rngs=rngs)
+
+    def __call__(self, x):
+        """x [B, H, W, 2] -> [B, H-2, W-1, 6]."""
+        for layer in self.stem:
+            x = layer(x)
+        for layer in self.head:
+            x = layer(x)
+        return self.norm(x)
+
+
+MOCK_LAYOUT = {
+    "stem.0.weight": (4, 2, 3, 2), "stem.1.weight": (4,), "stem.1.bias": (4,), "stem.1.running_mean": (4,),
+    "stem.1.running_var": (4,), "stem.3.weight": (3, 4, 1, 1), "stem.3.bias": (3,), "head.0.weight": (5, 3),
+    "head.0.bias": (5,), "head.2.weight": (6, 5), "head.2.bias": (6,), "norm.weight": (6,), "norm.bias": (6,),
+}
+
+
+def random_state_dict(layout, seed=0):
+    rng = np.random.default_rng(seed)
+    sd = {k: rng.standard_normal(s).astype(np.float32) for k, s in layout.items()}
+    for k in list(sd):
+        if k.endswith("running_var"):
+            sd[k] = np.abs(sd[k]) + 0.5
+        if k.endswith("running_mean"):
+            sd[k[: -len("running_mean")] + "num_batches_tracked"] = np.array(17, np.int64)
+    return sd
+
+
+def torch_mock(torch):
+    net = torch.nn.Module()
+    net.stem = torch.nn.Sequential(torch.nn.Conv2d(2, 4, (3, 2), bias=False), torch.nn.BatchNorm2d(4),
+                                   torch.nn.ReLU(), torch.nn.Conv2d(4, 3, 1))
+    net.head = torch.nn.Sequential(torch.nn.Linear(3, 5), torch.nn.ReLU(), torch.nn.Linear(5, 6))
+    net.norm = torch.nn.LayerNorm(6)
+    return net.eval()
+
+
+def test_layout_follows_the_rule():
+    layout = torch_layout(abstract_model(MockNet, None))
+    assert {k: s.torch_shape for k, s in layout.items()} == MOCK_LAYOUT
+
+
+def test_mock_matches_torch_forward():
+    torch = pytest.importorskip("torch")
+    tnet = torch_mock(torch)
+    with torch.no_grad():
+        for p in tnet.parameters():
+            p.copy_(torch.randn(p.shape, generator=torch.Generator().manual_seed(p.numel())))
+        tnet.stem[1].running_mean.copy_(torch.tensor([0.3, -0.2, 0.1, 0.5]))
+        tnet.stem[1].running_var.copy_(torch.tensor([0.5, 1.5, 2.0, 0.7]))
+    x = np.random.default_rng(1).standard_normal((2, 2, 7, 6)).astype(np.float32)
+    with torch.no_grad():
+        t = tnet.stem(torch.from_numpy(x)).permute(0, 2, 3, 1)
+        want = tnet.norm(tnet.head(t)).numpy()
+    model = MockNet(rngs=nnx.Rngs(0))
+    report = load_state_dict(model, {k: v.numpy() for k, v in tnet.state_dict().items()})
+    assert report.n_tensors == len(MOCK_LAYOUT) and report.dropped == ("stem.1.num_batches_tracked",)
+    got = np.asarray(model(jnp.asarray(np.transpose(x, (0, 2, 3, 1)))))
+    np.testing.assert_allclose(got, want, atol=1e-5, rtol=1e-5)
+
+
+def test_values_land_transposed_and_round_trip():
+    sd = random_state_dict(MOCK_LAYOUT)
+    model = MockNet(rngs=nnx.Rngs(0))
+    load_state_dict(model, {"matcher." + k: v for k, v in sd.items()})
+    np.testing.assert_array_equal(model.head[0].kernel[...], sd["head.0.weight"].T)
+    np.testing.assert_array_equal(model.stem[0].kernel[...][2, 1, 0, 3], sd["stem.0.weight"][3, 0, 2, 1])
+    np.testing.assert_array_equal(model.stem[1].var[...], sd["stem.1.running_var"])
+    np.testing.assert_array_equal(model.norm.scale[...], sd["norm.weight"])
+    back = to_torch_state_dict(model)
+    assert set(back) == set(MOCK_LAYOUT)
+    for k, v in back.items():
+        np.testing.assert_array_equal(v, sd[k])
+
+
+def test_every_problem_is_named_and_nothing_loads():
+    sd = random_state_dict(MOCK_LAYOUT)
+    del sd["stem.3.bias"], sd["norm.weight"]
+    sd["head.1.weight"] = np.zeros((5, 5), np.float32)
+    sd["head.0.num_batches_tracked"] = np.array(1)  # only dropped where a BatchNorm is
+    sd["head.2.weight"] = np.zeros((5, 6), np.float32)  # transposed: an un-converted Flax kernel
+    sd["stem.0.weight"] = np.zeros((4, 2, 2, 3), np.float32)  # kernel H and W swapped
+    sd["head.0.bias"] = np.zeros(5, np.int64)
+    model = MockNet(rngs=nnx.Rngs(0))
+    before = jax.tree.map(np.array, nnx.state(model))
+    with pytest.raises(ConversionError) as info:
+        load_state_dict(model, sd)
+    err = info.value
+    assert set(err.missing) == {"stem.3.bias", "norm.weight"}
+    assert set(err.unexpected) == {"head.1.weight", "head.0.num_batches_tracked"}
+    assert err.mismatched["head.2.weight"][:2] == ((6, 5), (5, 6))
+    assert err.mismatched["stem.0.weight"][:2] == ((4, 2, 3, 2), (4, 2, 2, 3))
+    assert "int64" in err.mismatched["head.0.bias"][2]
+    msg = str(err)
+    assert "7 problem(s)" in msg and "head.2.weight: expected [6, 5], got [5, 6]" in msg
+    assert isinstance(err, ValueError)
+    after = jax.tree.map(np.array, nnx.state(model))
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after), strict=True))
+
+
+def test_prefix_handling_and_dtype_cast():
+    sd = {k: v.astype(np.float64) for k, v in random_state_dict(MOCK_LAYOUT).items()}
+    with pytest.raises(ConversionError) as info:
+        convert_state_dict(abstract_model(MockNet, None), {"matcher." + k: v for k, v in sd.items()}, strip=None)
+    assert len(info.value.missing) == len(MOCK_LAYOUT)
+    state, _ = convert_state_dict(abstract_model(MockNet, None), sd)
+    assert state["head"][0]["kernel"].get_value().dtype == np.float32
+    assert strip_prefix({"matcher.a": 1, "b": 2}, "matcher.") == {"a": 1, "b": 2}
+
+
+# ------------------------------------------------------------------------------------------ full-size layouts
+
+KINDS = {"OnePosePlus_model": "matcher", "LoFTR_outdoor": "loftr_outdoor", "LoFTR_for_OnePose_Plus": "loftr_sfm"}
+
+
+def default_layouts(parity_dir):
+    return json.loads((parity_dir / "keys_default.json").read_text())["models"]
+
+
+@pytest.mark.parametrize("ref_name", sorted(KINDS))
+def test_kind_detection_from_full_size_keys(parity_dir, ref_name):
+    keys = default_layouts(parity_dir)[ref_name]["keys"]
+    assert detect_model_kind(keys) == KINDS[ref_name]
+    assert detect_model_kind(["matcher." + k for k in keys]) == KINDS[ref_name]
+
+
+def test_kind_detection_rejects_other_networks():
+    with pytest.raises(ValueError, match="cannot tell the model kind"):
+        detect_model_kind(MOCK_LAYOUT)
+
+
+def test_full_size_backbone_layout(parity_dir):
+    from onepose_jax.nets.backbone import ResNetFPN
+    from onepose_jax.nets.configs import LOFTR_OUTDOOR
+
+    ref = default_layouts(parity_dir)["LoFTR_outdoor"]["keys"]
+    ref = {k[len("backbone."):]: tuple(s) for k, s in ref.items()
+           if k.startswith("backbone.") and not k.endswith("num_batches_tracked")}
+    layout = torch_layout(abstract_model(ResNetFPN, LOFTR_OUTDOOR.backbone))
+    assert {k: s.torch_shape for k, s in layout.items()} == ref
+
+
+def test_backbone_fixture_forward(parity_dir):
+    # The converted reduced-size weights reproduce the reference's backbone maps (transposes included).
+    from onepose_jax.nets.backbone import ResNetFPN
+    from onepose_jax.nets.configs import BackboneConfig
+
+    z = np.load(parity_dir / "onepose_small_weights.npz")
+    sd = {k[3:]: z[k] for k in z.files if k.startswith("sd/backbone.")}
+    model = ResNetFPN(BackboneConfig(32, (32, 48, 64)), rngs=nnx.Rngs(0))
+    load_state_dict(model, strip_prefix(sd, "backbone."))
+    fx = np.load(parity_dir / "onepose_small_backbone_internals.npz")
+    image = jnp.asarray(np.transpose(fx["input/image"], (0, 2, 3, 1)))
+    coarse, fine = nnx.jit(lambda m, x: m(x, use_running_average=True))(model, image)
+    for got, name in ((coarse, "backbone#0.0"), (fine, "backbone#0.1")):
+        want = np.transpose(fx[name], (0, 2, 3, 1))
+        fp64_dev = json.loads(str(fx["meta"]))["arrays"][name]["fp64_dev"]
+        tol = max(1e-5 * np.abs(want).max(), 10 * fp64_dev)
+        assert np.abs(np.asarray(got) - want).max() <= tol, name
