@@ -93,22 +93,6 @@ def check_box_corners(corners: np.ndarray, where: str | Path) -> np.ndarray:
     return c
 
 
-def box_corners_from_extents(extents: np.ndarray) -> np.ndarray:
-    """Corners [8, 3] of the box ``±extents/2`` (object frame, m) in the reference's order.
-
-    Order of ``parse_scanned_data.py:get_bbox3d``: y = -, -, -, -, +, +, +, +; within each half
-    (x, z) = (-,-), (+,-), (+,+), (-,+).
-    """
-    e = np.asarray(extents, dtype=np.float64).reshape(-1)
-    if e.shape != (3,) or not np.all(np.isfinite(e)) or np.any(e <= 0):
-        raise ValueError(f"box extents must be 3 positive numbers, got {extents!r}")
-    signs = np.array(
-        [[-1, -1, -1], [1, -1, -1], [1, -1, 1], [-1, -1, 1], [-1, 1, -1], [1, 1, -1], [1, 1, 1], [-1, 1, 1]],
-        dtype=np.float64,
-    )
-    return signs * e * 0.5
-
-
 def _load_matrix(path: Path, shape: tuple[int, int], what: str) -> np.ndarray:
     try:
         m = np.loadtxt(path, dtype=np.float64, ndmin=2)
@@ -142,8 +126,9 @@ def check_image_file(path: Path, decode: bool = False) -> None:
 # -------------------------------------------------------------------------------------------------- writing
 
 
-def _atomic_bytes(path: Path, data: bytes) -> None:
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     """Write ``data`` to a temporary file beside ``path``, then rename it over ``path``."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
@@ -162,14 +147,14 @@ def _atomic_savetxt(path: Path, array: np.ndarray) -> None:
 
     buf = io.StringIO()
     np.savetxt(buf, np.asarray(array, dtype=np.float64))
-    _atomic_bytes(path, buf.getvalue().encode())
+    atomic_write_bytes(path, buf.getvalue().encode())
 
 
 def _atomic_png(path: Path, image: np.ndarray) -> None:
     ok, enc = cv2.imencode(".png", image)
     if not ok:
         raise ValueError(f"{path}: cv2 cannot encode an image of shape {image.shape}, dtype {image.dtype}")
-    _atomic_bytes(path, enc.tobytes())
+    atomic_write_bytes(path, enc.tobytes())
 
 
 def _check_image_array(image: np.ndarray, what: str) -> np.ndarray:
@@ -212,7 +197,7 @@ def write_extra(path: Path, value: np.ndarray) -> Path:
         out = path.with_name(path.name + ".npy")
         buf = io.BytesIO()
         np.save(buf, value, allow_pickle=False)
-        _atomic_bytes(out, buf.getvalue())
+        atomic_write_bytes(out, buf.getvalue())
     return out
 
 
@@ -264,16 +249,6 @@ def write_frame(
         _atomic_savetxt(seq / REPROJ_BOX / f"{name}.txt", reproj_box)
     for folder, value in (extras or {}).items():
         write_extra(seq / folder / name, value)
-
-
-def write_intrinsics_txt(seq_dir: str | Path, K: np.ndarray) -> Path:
-    """Write ``intrinsics.txt`` ("fx: ..\\nfy: ..\\ncx: ..\\ncy: ..") of the full frames; returns the path."""
-    path = Path(seq_dir) / INTRINSICS_TXT
-    K = check_intrinsics(K, path)
-    fx, fy, cx, cy = (float(v) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
-    text = f"fx: {fx!r}\nfy: {fy!r}\ncx: {cx!r}\ncy: {cy!r}"  # repr: exact float round trip
-    _atomic_bytes(path, text.encode())
-    return path
 
 
 # -------------------------------------------------------------------------------------------------- reading

@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 from onepose_jax.data import onepose as op
+from onepose_jax.data.arkit import box_corners_from_extents, write_intrinsics_txt
 
 
 def _pose(rng):
@@ -64,7 +65,7 @@ def test_frame_round_trip_exact(tmp_path):
 
 def test_object_round_trip(tmp_path):
     rng = np.random.default_rng(1)
-    corners = op.box_corners_from_extents([0.1, 0.2, 0.3])
+    corners = box_corners_from_extents([0.1, 0.2, 0.3])
     op.write_box(tmp_path, corners)
     for name in ("cup-10", "cup-2", "cup-1"):
         _write_seq(tmp_path / name, rng, indices=(0,))
@@ -76,7 +77,7 @@ def test_object_round_trip(tmp_path):
 
 
 def test_box_corner_order_is_reference_get_bbox3d():
-    c = op.box_corners_from_extents([2.0, 4.0, 6.0])
+    c = box_corners_from_extents([2.0, 4.0, 6.0])
     assert c[0].tolist() == [-1, -2, -3] and c[1].tolist() == [1, -2, -3] and c[2].tolist() == [1, -2, 3]
     assert c[3].tolist() == [-1, -2, 3] and np.array_equal(c[4:], c[:4] * [1, -1, 1])
 
@@ -85,7 +86,7 @@ def test_intrinsics_txt_round_trip_and_fallback(tmp_path):
     rng = np.random.default_rng(2)
     K = np.array([[1450.123456789, 0, 719.5], [0, 1451.5, 959.25], [0, 0, 1]])
     _write_seq(tmp_path, rng, indices=(0, 1))
-    op.write_intrinsics_txt(tmp_path, K)
+    write_intrinsics_txt(tmp_path, K)
     assert np.array_equal(op.read_intrinsics_txt(tmp_path / "intrinsics.txt"), K)
     # intrin/ as the reference's symlink to intrin_ba/ is not full-image K: fall back to intrinsics.txt
     os.symlink("intrin_ba", tmp_path / "intrin")
