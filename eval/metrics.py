@@ -8,6 +8,7 @@ and every success test counts it as a failure.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -317,3 +318,26 @@ def point_cloud_completeness(
     samples = sample_surface(mesh, num_samples, seed=seed)
     dist_mm = cKDTree(points).query(samples, k=1)[0] * 1000.0
     return {float(k): float(np.mean(dist_mm < k)) for k in thresholds_mm}
+
+
+def point_cloud_metrics(
+    points: np.ndarray,
+    mesh: trimesh.Trimesh,
+    thresholds_mm: Sequence[float] = Thresholds.point_cloud_mm,
+    num_samples: int = 20000,
+    seed: int = 0,
+) -> dict[str, float]:
+    """Accuracy and completeness of a reconstruction [N, 3] (m) against `mesh`, as one flat record.
+
+    Keys: "num_points", "acc@<k>mm", "comp@<k>mm" (fractions) and "median_dist_mm" (NaN if empty).
+    """
+    acc = point_cloud_accuracy(points, mesh, thresholds_mm)
+    comp = point_cloud_completeness(points, mesh, thresholds_mm, num_samples=num_samples, seed=seed)
+    dist = point_mesh_distance(points, mesh)
+    out = {
+        "num_points": float(len(dist)),
+        "median_dist_mm": float(np.median(dist) * 1000) if len(dist) else math.nan,
+    }
+    out.update({f"acc@{k:g}mm": v for k, v in acc.items()})
+    out.update({f"comp@{k:g}mm": v for k, v in comp.items()})
+    return out

@@ -256,3 +256,14 @@ def test_empty_point_clouds_are_zero_not_errors():
     assert M.point_cloud_completeness(empty, mesh) == {1.0: 0.0, 3.0: 0.0, 5.0: 0.0}
     with pytest.raises(ValueError, match=r"\[N, 3\]"):
         M.point_cloud_accuracy(np.zeros((4, 2)), mesh)
+
+
+def test_point_cloud_metrics_record():
+    mesh = trimesh.creation.box((0.2, 0.2, 0.2))
+    pts = np.array([[0.0, 0.0, 0.1005], [0.0, 0.0, 0.104], [0.0, 0.0, 0.3]])  # 0.5, 4 and 200 mm off
+    rec = M.point_cloud_metrics(pts, mesh, thresholds_mm=(1.0, 5.0), num_samples=1000)
+    assert rec["num_points"] == 3 and rec["median_dist_mm"] == pytest.approx(4.0, rel=1e-9)
+    assert rec["acc@1mm"] == pytest.approx(1 / 3) and rec["acc@5mm"] == pytest.approx(2 / 3)
+    assert rec["comp@5mm"] < 0.01  # three points cover almost none of the surface
+    empty = M.point_cloud_metrics(np.zeros((0, 3)), mesh)
+    assert empty["num_points"] == 0 and np.isnan(empty["median_dist_mm"]) and empty["acc@1mm"] == 0.0

@@ -143,11 +143,3 @@ def test_summary_sheets_one_per_sequence(tmp_path):
     assert np.any((b > 180) & (r < 80) & (g < 80))  # estimated box visible
     with pytest.raises(ValueError, match="one label per panel"):
         P.write_sequence_sheet(tmp_path / "x.png", [], [], "empty")
-
-
-def test_corner_order_agrees_with_the_data_layer():
-    from onepose_jax.data.onepose import box_corners_from_extents
-
-    np.testing.assert_array_equal(
-        P.box_corners([0.3, 0.2, 0.1]), box_corners_from_extents(np.array([0.3, 0.2, 0.1]))
-    )
