@@ -1,0 +1,238 @@
+"""SE(3), camera and rotation helpers against numpy / scipy and against their defining identities."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from onepose_jax.ops import geometry as g
+from scipy.spatial.transform import Rotation
+
+
+def _random_T(rng, n=None):
+    R = Rotation.random(n, random_state=rng).as_matrix()
+    t = rng.normal(size=(3,) if n is None else (n, 3))
+    T = np.zeros(R.shape[:-2] + (4, 4))
+    T[..., :3, :3], T[..., :3, 3], T[..., 3, 3] = R, t, 1.0
+    return T
+
+
+def _K():
+    return np.array([[500.0, 0.0, 255.5], [0.0, 480.0, 250.0], [0.0, 0.0, 1.0]])
+
+
+def test_invert_and_compose_match_numpy():
+    rng = np.random.default_rng(0)
+    T = _random_T(rng, 5)
+    with jax.enable_x64(True):
+        inv = np.asarray(g.invert(jnp.asarray(T)))
+        np.testing.assert_allclose(inv, np.linalg.inv(T), atol=1e-12)
+        np.testing.assert_allclose(
+            np.asarray(g.compose(jnp.asarray(T), inv)), np.broadcast_to(np.eye(4), T.shape), atol=1e-12
+        )
+        assert g.invert(jnp.asarray(T)).dtype == jnp.float64
+    inv32 = np.asarray(g.invert(jnp.asarray(T, jnp.float32)))
+    np.testing.assert_allclose(inv32, np.linalg.inv(T), atol=1e-5)
+
+
+def test_relative_pose_maps_camera0_points_to_camera1():
+    rng = np.random.default_rng(1)
+    T_cam0_obj, T_cam1_obj = _random_T(rng), _random_T(rng)
+    X_obj = rng.normal(size=(7, 3))
+    with jax.enable_x64(True):
+        T_cam1_cam0 = g.relative_pose(jnp.asarray(T_cam1_obj), jnp.asarray(T_cam0_obj))
+        X_cam0 = g.transform_points(jnp.asarray(T_cam0_obj), jnp.asarray(X_obj))
+        X_cam1 = np.asarray(g.transform_points(T_cam1_cam0, X_cam0))
+    expected = X_obj @ T_cam1_obj[:3, :3].T + T_cam1_obj[:3, 3]
+    np.testing.assert_allclose(X_cam1, expected, atol=1e-12)
+
+
+def test_camera_center_projects_to_origin():
+    rng = np.random.default_rng(2)
+    T = _random_T(rng)
+    C = np.asarray(g.camera_center(jnp.asarray(T, jnp.float32)))
+    np.testing.assert_allclose(T[:3, :3] @ C + T[:3, 3], 0.0, atol=1e-5)
+
+
+@pytest.mark.parametrize("z_eps", [0.0, 1e-4, 1e-6])
+def test_project_matches_formula_and_backproject_inverts(z_eps):
+    rng = np.random.default_rng(3)
+    K = _K()
+    X = np.concatenate([rng.uniform(-1, 1, (11, 2)), rng.uniform(0.5, 3, (11, 1))], -1)
+    with jax.enable_x64(True):
+        uv, z = g.project(jnp.asarray(K), jnp.asarray(X), z_eps=z_eps)
+        uvw = X @ K.T
+        np.testing.assert_allclose(np.asarray(uv), uvw[:, :2] / (uvw[:, 2:] + z_eps), rtol=1e-13)
+        np.testing.assert_array_equal(np.asarray(z), X[:, 2])
+        back = g.backproject(
+            jnp.asarray(K), g.project(jnp.asarray(K), jnp.asarray(X))[0], jnp.asarray(X[:, 2])
+        )
+    np.testing.assert_allclose(np.asarray(back), X, atol=1e-12)
+
+
+def test_rotation_error_known_angles_and_clamps():
+    rng = np.random.default_rng(4)
+    R_gt = Rotation.random(random_state=rng).as_matrix()
+    for deg in [0.0, 0.5, 3.0, 45.0, 179.0]:
+        axis = rng.normal(size=3)
+        dR = Rotation.from_rotvec(np.radians(deg) * axis / np.linalg.norm(axis)).as_matrix()
+        with jax.enable_x64(True):
+            err = float(g.rotation_error_deg(jnp.asarray(dR @ R_gt), jnp.asarray(R_gt)))
+        assert err == pytest.approx(deg, abs=1e-6)
+    # trace slightly above 3 (reference clamp) and slightly below -1 (our extra clamp): no NaN.
+    assert float(g.rotation_error_deg(jnp.eye(3) * (1 + 1e-6), jnp.eye(3))) == 0.0
+    flip = np.diag([-1.0, -1.0, 1.0]) * (1 + 1e-6)
+    assert float(g.rotation_error_deg(jnp.asarray(flip, jnp.float32), jnp.eye(3))) == pytest.approx(180.0)
+
+
+def test_pose_errors_and_translation_error():
+    rng = np.random.default_rng(5)
+    T_gt = _random_T(rng)
+    T_pred = T_gt.copy()
+    T_pred[:3, 3] += [0.03, -0.04, 0.0]
+    r, t = g.pose_errors(jnp.asarray(T_pred, jnp.float32), jnp.asarray(T_gt, jnp.float32))
+    assert float(r) == pytest.approx(0.0, abs=0.05)  # float32 arccos near 1 resolves ~0.03 deg
+    assert float(t) == pytest.approx(0.05, rel=1e-5)
+
+
+ANGLES = [0.0, 1e-12, 1e-7, 1e-4, 1e-3, 2e-3, 0.3, 1.5, 2.09, 2.1, 3.0, np.pi - 1e-3, np.pi - 1e-6, np.pi]
+
+
+@pytest.mark.parametrize("angle", ANGLES)
+def test_axis_angle_roundtrip_matches_scipy_float64(angle):
+    rng = np.random.default_rng(int(angle * 1e6) % 2**31)
+    axis = rng.normal(size=3)
+    w = angle * axis / np.linalg.norm(axis)
+    with jax.enable_x64(True):
+        R = g.axis_angle_to_matrix(jnp.asarray(w))
+        np.testing.assert_allclose(np.asarray(R), Rotation.from_rotvec(w).as_matrix(), atol=1e-14)
+        w_back = np.asarray(g.matrix_to_axis_angle(R))
+    if angle > np.pi - 1e-9:  # at exactly pi, w and -w are the same rotation
+        w_back = w_back if np.dot(w_back, w) >= 0 else -w_back
+    np.testing.assert_allclose(w_back, w, atol=1e-12)
+
+
+@pytest.mark.parametrize("angle", ANGLES)
+def test_axis_angle_float32_precision(angle):
+    axis = np.array([0.3, -0.5, 0.81])
+    w = angle * axis / np.linalg.norm(axis)
+    R = g.axis_angle_to_matrix(jnp.asarray(w, jnp.float32))
+    np.testing.assert_allclose(np.asarray(R), Rotation.from_rotvec(w).as_matrix(), atol=3e-7)
+    w_back = np.asarray(g.matrix_to_axis_angle(jnp.asarray(Rotation.from_rotvec(w).as_matrix(), jnp.float32)))
+    if angle > np.pi - 1e-5:
+        w_back = w_back if np.dot(w_back, w) >= 0 else -w_back
+    np.testing.assert_allclose(w_back, w, atol=2e-6)
+
+
+@jax.jit
+def _all_rotation_grads(w):
+    """Gradients through every rotation conversion at w (jitted once: hypothesis then runs fast)."""
+    gw = jax.grad(lambda v: jnp.sum(g.axis_angle_to_matrix(v) * jnp.arange(9.0).reshape(3, 3)))(w)
+    R = g.axis_angle_to_matrix(w)
+    gR = jax.grad(lambda M: jnp.sum(g.matrix_to_axis_angle(M) * jnp.array([1.0, 2.0, 3.0])))(R)
+    gq = jax.grad(lambda M: jnp.sum(g.matrix_to_quat_wxyz(M) * jnp.array([1.0, 2.0, 3.0, 4.0])))(R)
+    gqm = jax.grad(lambda q: jnp.sum(g.quat_wxyz_to_matrix(q)))(g.matrix_to_quat_wxyz(R))
+    return gw, gR, gq, gqm
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    angle=st.sampled_from(ANGLES) | st.floats(0.0, np.pi),
+    axis=st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda a: np.linalg.norm(a) > 1e-3),
+)
+def test_rotation_gradients_finite(angle, axis):
+    w = jnp.asarray(angle * np.asarray(axis) / np.linalg.norm(axis), jnp.float32)
+    for grad in _all_rotation_grads(w):
+        assert np.all(np.isfinite(np.asarray(grad)))
+
+
+def test_log_exp_jacobian_is_identity_away_from_pi():
+    """d log(exp(w)) / dw = I: checks the gradients are right, not only finite (including at w = 0)."""
+    with jax.enable_x64(True):
+        jac = jax.jit(jax.jacobian(lambda v: g.matrix_to_axis_angle(g.axis_angle_to_matrix(v))))
+        for w in ([0.0, 0.0, 0.0], [1e-5, -2e-5, 0.0], [0.3, 0.2, -0.1], [2.0, 0.5, 1.0]):
+            np.testing.assert_allclose(np.asarray(jac(jnp.asarray(w))), np.eye(3), atol=1e-9)
+
+
+def test_quaternion_conversions_match_scipy():
+    rng = np.random.default_rng(6)
+    Rs = Rotation.random(50, random_state=rng)
+    special = Rotation.from_rotvec([[np.pi, 0, 0], [0, np.pi, 0], [0, 0, np.pi], [0, 0, 0]])
+    Rs = Rotation.concatenate([Rs, special])
+    q_ref = Rs.as_quat(scalar_first=True)
+    q_ref = np.where(q_ref[:, :1] < 0, -q_ref, q_ref)
+    with jax.enable_x64(True):
+        q = np.asarray(g.matrix_to_quat_wxyz(jnp.asarray(Rs.as_matrix())))
+        np.testing.assert_allclose(q, q_ref, atol=1e-12)
+        R = np.asarray(g.quat_wxyz_to_matrix(jnp.asarray(3.0 * q_ref)))  # un-normalised input
+        np.testing.assert_allclose(R, Rs.as_matrix(), atol=1e-12)
+    assert np.all(q[:, 0] >= 0)
+
+
+def test_is_rigid_numpy_and_jax():
+    rng = np.random.default_rng(7)
+    T = _random_T(rng)
+    bad = {
+        "scaled": T * np.diag([1.01, 1.0, 1.0, 1.0]),
+        "reflection": T @ np.diag([-1.0, 1.0, 1.0, 1.0]),
+        "last_row": T + np.array([[0, 0, 0, 0]] * 3 + [[0.1, 0, 0, 0]]),
+        "nan": np.where(np.eye(4) > 0, np.nan, T),
+    }
+    assert bool(g.is_rigid(T)) and isinstance(g.is_rigid(T), np.bool_)
+    assert bool(g.is_rigid(T.tolist()))
+    for name, B in bad.items():
+        assert not bool(g.is_rigid(B)), name
+        assert not bool(jax.jit(g.is_rigid)(jnp.asarray(B))), name
+    assert not bool(g.is_rigid(np.eye(3)))
+    batch = np.stack([T, bad["scaled"], bad["reflection"]])
+    np.testing.assert_array_equal(g.is_rigid(batch), [True, False, False])
+    np.testing.assert_array_equal(
+        np.asarray(jax.jit(g.is_rigid)(jnp.asarray(batch, jnp.float32))), [True, False, False]
+    )
+    # tolerance: an orthonormality error of 1e-6 passes at 1e-4, fails at 1e-8
+    near = T.copy()
+    near[0, 0] += 1e-6
+    assert bool(g.is_rigid(near, 1e-4)) and not bool(g.is_rigid(near, 1e-8))
+
+
+def test_assert_rigid_messages():
+    T = _random_T(np.random.default_rng(8))
+    np.testing.assert_array_equal(g.assert_rigid(T), T)
+    with pytest.raises(ValueError, match=r"poses/3.txt: expected a 4x4"):
+        g.assert_rigid(np.eye(3), name="poses/3.txt")
+    with pytest.raises(ValueError, match="determinant"):
+        g.assert_rigid(T @ np.diag([-1.0, 1, 1, 1]))
+    with pytest.raises(ValueError, match="orthonormal"):
+        g.assert_rigid(T * np.diag([2.0, 1, 1, 1]))
+    with pytest.raises(ValueError, match="last row"):
+        g.assert_rigid(T + np.array([[0, 0, 0, 0]] * 3 + [[0, 0, 1.0, 0]]))
+    with pytest.raises(ValueError, match="non-finite"):
+        g.assert_rigid(np.full((4, 4), np.nan))
+
+
+def test_bad_shapes_raise_clear_errors():
+    with pytest.raises(ValueError, match="4x4"):
+        g.invert(jnp.eye(3))
+    with pytest.raises(ValueError, match="points_a"):
+        g.transform_points(jnp.eye(4), jnp.ones((5, 2)))
+    with pytest.raises(ValueError, match="K must be 3x3"):
+        g.project(jnp.eye(4), jnp.ones((5, 3)))
+    with pytest.raises(ValueError, match="depth must have shape"):
+        g.backproject(jnp.eye(3), jnp.ones((5, 2)), jnp.ones((4,)))
+    with pytest.raises(ValueError, match="axis_angle"):
+        g.axis_angle_to_matrix(jnp.ones((2, 4)))
+
+
+def test_batched_and_vmapped_agree():
+    rng = np.random.default_rng(9)
+    w = jnp.asarray(rng.normal(size=(6, 3)), jnp.float32)
+    np.testing.assert_allclose(
+        np.asarray(g.axis_angle_to_matrix(w)), np.asarray(jax.vmap(g.axis_angle_to_matrix)(w)), atol=1e-7
+    )
+    R = g.axis_angle_to_matrix(w)
+    np.testing.assert_allclose(
+        np.asarray(jax.jit(g.matrix_to_axis_angle)(R)),
+        np.asarray(jax.vmap(g.matrix_to_axis_angle)(R)),
+        atol=1e-6,
+    )
