@@ -1,0 +1,59 @@
+"""Dual-softmax coarse matching head shared by LoFTR and the OnePose++ matcher (SPEC 1.7, 2.2).
+
+Fixed-size outputs: every match array has K = max_matches slots and a `valid` mask (DESIGN convention 2).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from onepose_jax.nets.configs import CoarseMatchingConfig
+from onepose_jax.ops.matching import dual_softmax, extract_matches, mutual_nearest, similarity
+
+
+class MatchIds(NamedTuple):
+    """Batched fixed-size matches: i_ids, j_ids int32 [B, K] (row / column of conf), mconf [B, K],
+    valid bool [B, K] (valid rows first, i ascending), num int32 [B] (matches before truncation to K)."""
+
+    i_ids: jax.Array
+    j_ids: jax.Array
+    mconf: jax.Array
+    valid: jax.Array
+    num: jax.Array
+
+
+def confidence(feat0, feat1, temperature: float, mask0=None, mask1=None):
+    """Dual-softmax confidence [B, L, S] of feat0 [B, L, C] against feat1 [B, S, C]; masks bool [B, L] / [B, S]."""
+    return dual_softmax(similarity(feat0, feat1, temperature), mask0, mask1)
+
+
+def select_matches(conf, cfg: CoarseMatchingConfig, eligible0, eligible1, thr: float | None = None) -> MatchIds:
+    """Threshold, eligibility (border / padding) and mutual nearest neighbours, then fixed-size extraction.
+
+    Args: conf [B, L, S]; eligible0 bool [B, L] or None, eligible1 bool [B, S] or None (rows / columns that may
+    match: border mask and padding); thr overrides cfg.thr (a static Python float).
+    """
+    thr = cfg.thr if thr is None else thr
+    mask = mutual_nearest(conf, thr, eligible0, eligible1)
+    k = cfg.max_matches or min(conf.shape[-2], conf.shape[-1])
+    m = jax.vmap(lambda a, c: extract_matches(a, c, k))(mask, conf)
+    return MatchIds(m.i_ids, m.j_ids, m.mconf, m.valid, m.num)
+
+
+def cell_corners(ids, grid_w: int, cell_size: float, scale_xy=None):
+    """Pixel (x, y) of coarse cells: (id % grid_w, id // grid_w) * cell_size * scale_xy (no +0.5, SPEC 10.7).
+
+    Args: ids int [B, K]; scale_xy [B, 2] (x, y) image scale or None. Returns [B, K, 2] float32.
+    """
+    xy = jnp.stack([ids % grid_w, ids // grid_w], axis=-1).astype(jnp.float32) * jnp.float32(cell_size)
+    if scale_xy is not None:
+        xy = xy * scale_xy[:, None, :].astype(jnp.float32)
+    return xy
+
+
+def check_scale(scale_xy, batch: int, name: str) -> None:
+    """Raise ValueError unless scale_xy is None or [batch, 2]."""
+    if scale_xy is not None and tuple(scale_xy.shape) != (batch, 2):
+        raise ValueError(f"{name} must be [B, 2] = [{batch}, 2] (x, y scale), got {tuple(scale_xy.shape)}")
