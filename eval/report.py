@@ -91,6 +91,8 @@ def evaluate_frame(
 def frame_successes(fr: FrameResult, th: M.Thresholds = M.REFERENCE_THRESHOLDS) -> dict[str, float]:
     """Per-frame success indicators (1.0 / 0.0) for every metric the frame has; failed frames give 0."""
     e = fr.errors
+    if not fr.failed and not {"R_err_deg", "t_err_cm"} <= e.keys():
+        raise ValueError(f"frame {fr.object}/{fr.sequence}/{fr.frame} has a pose but no R_err_deg/t_err_cm")
     out = {}
     for k in th.cm_degree:
         ok = not fr.failed and M.cm_degree_success(e["R_err_deg"], e["t_err_cm"], k)

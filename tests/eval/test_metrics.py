@@ -3,6 +3,8 @@
 import numpy as np
 import pytest
 import trimesh
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from onepose_jax.eval import metrics as M
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
@@ -267,3 +269,18 @@ def test_point_cloud_metrics_record():
     assert rec["comp@5mm"] < 0.01  # three points cover almost none of the surface
     empty = M.point_cloud_metrics(np.zeros((0, 3)), mesh)
     assert empty["num_points"] == 0 and np.isnan(empty["median_dist_mm"]) and empty["acc@1mm"] == 0.0
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(st.floats(-np.pi, np.pi), min_size=3, max_size=3),
+    st.lists(st.floats(-1, 1), min_size=3, max_size=3),
+)
+def test_rotation_error_is_the_relative_angle(rv_delta, rv_gt):
+    R_gt = Rotation.from_rotvec(rv_gt).as_matrix()
+    delta = Rotation.from_rotvec(rv_delta)
+    R_est = delta.as_matrix() @ R_gt
+    err = M.rotation_error_deg(R_est, R_gt)
+    assert np.isfinite(err) and 0.0 <= err <= 180.0
+    assert err == pytest.approx(np.rad2deg(delta.magnitude()), abs=1e-5)
+    assert M.rotation_error_deg(R_gt, R_est) == pytest.approx(err, abs=1e-9)  # symmetric

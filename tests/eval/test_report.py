@@ -68,6 +68,8 @@ def test_add_threshold_uses_the_diameter():
     assert R.frame_successes(bad)["ADD@0.1d"] == 0.0
     sym = _frame("a", 2, _T(angle=90.0), model_points=PTS, diameter_m=DIAM, symmetric=True)
     assert R.frame_successes(sym)["ADD-S@0.1d"] == 1.0 and "add_m" not in sym.errors
+    with pytest.raises(ValueError, match="no R_err_deg"):
+        R.frame_successes(R.FrameResult("a", "s", "0", _T(), _T()))
     with pytest.raises(ValueError, match="no diameter_m"):
         R.frame_successes(_frame("a", 3, _T(), model_points=PTS))
 
