@@ -1,0 +1,157 @@
+"""Coarse matching: similarity, dual-softmax confidence, border masks, mutual nearest neighbours and
+fixed-size match extraction (SPEC 1.7; LoFTR `coarse_matching.py`).
+
+Confidence matrices are `[*B, L, S]`: rows are the first side (3D points for the 2D-3D matcher, image0 cells
+for LoFTR), columns the second side (query / image1 cells, row-major `l = row * w + col`).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+from onepose_jax.ops.attention import masked_softmax
+
+
+def _check_matrix(x: Array, name: str) -> None:
+    if x.ndim < 2:
+        raise ValueError(f"{name} must have shape [*B, L, S] (at least 2 dims), got {list(x.shape)}")
+
+
+def _check_side_mask(mask: Array | None, expected: tuple[int, ...], name: str) -> None:
+    if mask is not None and tuple(mask.shape) != tuple(expected):
+        raise ValueError(f"{name} must have shape {list(expected)}, got {list(mask.shape)}")
+
+
+def similarity(
+    feat0: Float[Array, "*B L C"], feat1: Float[Array, "*B S C"], temperature: float
+) -> Float[Array, "*B L S"]:
+    """Scaled dot products `(f0 / sqrt(C)) . (f1 / sqrt(C)) / temperature` (SPEC 1.7).
+
+    Args: feat0 `[*B, L, C]`, feat1 `[*B, S, C]`; temperature as the reference spells it (matcher
+    `0.08 + 1e-4`, LoFTR `0.1`). Returns the logits `[*B, L, S]`.
+    """
+    if feat0.ndim < 2:
+        raise ValueError(f"feat0 must have shape [*B, L, C], got {list(feat0.shape)}")
+    if feat1.ndim != feat0.ndim or feat1.shape[:-2] != feat0.shape[:-2] or feat1.shape[-1] != feat0.shape[-1]:
+        raise ValueError(
+            f"feat1 must have shape [*B, S, C] = [{list(feat0.shape[:-2])}, S, {feat0.shape[-1]}] "
+            f"matching feat0 {list(feat0.shape)}, got {list(feat1.shape)}"
+        )
+    dtype = jnp.result_type(feat0.dtype, feat1.dtype)
+    scale = jnp.sqrt(jnp.asarray(feat0.shape[-1], dtype))
+    # Each side is divided by sqrt(C) before the product, as in the reference (same float32 rounding).
+    f0 = feat0.astype(dtype) / scale
+    f1 = feat1.astype(dtype) / scale
+    return jnp.einsum("...lc,...sc->...ls", f0, f1) / temperature
+
+
+def dual_softmax(
+    sim: Float[Array, "*B L S"],
+    mask0: Bool[Array, "*B L"] | None = None,
+    mask1: Bool[Array, "*B S"] | None = None,
+) -> Float[Array, "*B L S"]:
+    """Dual-softmax confidence `softmax(sim, axis L) * softmax(sim, axis S)` (SPEC 1.7, quirk 10.6).
+
+    Args: sim `[*B, L, S]` logits; mask0 `[*B, L]`, mask1 `[*B, S]` bool (True = real row / column).
+    Masked rows and columns take no part in either softmax and get confidence exactly 0 (the reference
+    fills them with -1e9, which gives the same values for the real entries). Returns conf `[*B, L, S]`.
+    """
+    _check_matrix(sim, "sim")
+    _check_side_mask(mask0, sim.shape[:-1], "mask0")
+    _check_side_mask(mask1, sim.shape[:-2] + sim.shape[-1:], "mask1")
+    mask = None
+    if mask0 is not None:
+        mask = mask0[..., :, None]
+    if mask1 is not None:
+        mask = mask1[..., None, :] if mask is None else mask & mask1[..., None, :]
+    return masked_softmax(sim, mask, axis=-2) * masked_softmax(sim, mask, axis=-1)
+
+
+def border_mask(h: int, w: int, border: int, *, top_left_only: bool = False) -> Bool[Array, " hw"]:
+    """Cells of an `h x w` grid that are eligible for matches, flattened row-major to `[h * w]`.
+
+    LoFTR excludes `border` rows and columns on all four sides. `top_left_only=True` reproduces the
+    OnePose++ matcher, whose `[-b:0]` slices are empty so only the top rows and left columns are excluded
+    (SPEC 1.7, quirk 10.4). `border <= 0` excludes nothing (as the reference's early return).
+    """
+    if h <= 0 or w <= 0:
+        raise ValueError(f"h and w must be positive grid sizes, got h={h}, w={w}")
+    keep = np.ones((h, w), dtype=bool)
+    if border > 0:
+        keep[:border] = False
+        keep[:, :border] = False
+        if not top_left_only:
+            keep[-border:] = False
+            keep[:, -border:] = False
+    return jnp.asarray(keep.reshape(h * w))
+
+
+def mutual_nearest(
+    conf: Float[Array, "*B L S"],
+    thr: float | Float[Array, ""],
+    valid0: Bool[Array, "*B L"] | None = None,
+    valid1: Bool[Array, "*B S"] | None = None,
+) -> Bool[Array, "*B L S"]:
+    """Threshold, side masks and mutual-nearest-neighbour test on a confidence matrix (SPEC 1.7).
+
+    `conf > thr` (strict) and valid0 (rows) and valid1 (columns) and `conf` equal to both its row maximum
+    and its column maximum. The maxima are taken over the full matrix, masked entries included, as the
+    reference does (it border-masks the boolean mask, not the confidences). Args: conf `[*B, L, S]`; thr a
+    scalar; valid0 `[*B, L]`, valid1 `[*B, S]` bool. Returns the match mask `[*B, L, S]`.
+    """
+    _check_matrix(conf, "conf")
+    _check_side_mask(valid0, conf.shape[:-1], "valid0")
+    _check_side_mask(valid1, conf.shape[:-2] + conf.shape[-1:], "valid1")
+    mask = conf > thr
+    if valid0 is not None:
+        mask = mask & valid0[..., :, None]
+    if valid1 is not None:
+        mask = mask & valid1[..., None, :]
+    row_max = conf.max(axis=-1, keepdims=True)
+    col_max = conf.max(axis=-2, keepdims=True)
+    return mask & (conf == row_max) & (conf == col_max)
+
+
+class Matches(NamedTuple):
+    """Fixed-size coarse matches of one element: `K = max_matches` rows, the first `min(num, K)` valid.
+
+    i_ids int32 `[K]` row index (ascending), j_ids int32 `[K]` column index, mconf `[K]` confidence, valid
+    bool `[K]`, num int32 `[]` number of matches before truncation to K. Invalid rows hold 0.
+    """
+
+    i_ids: Int[Array, " K"]
+    j_ids: Int[Array, " K"]
+    mconf: Float[Array, " K"]
+    valid: Bool[Array, " K"]
+    num: Int[Array, ""]
+
+
+def extract_matches(mask: Bool[Array, "L S"], conf: Float[Array, "L S"], max_matches: int) -> Matches:
+    """Turn a match mask into `max_matches` fixed-size (i, j, conf) rows, ordered like `torch.where`.
+
+    One element (vmap for batches). As the reference, each row with any True entry gives one match at its
+    first True column (`mask.max(dim=-1)`); rows come out in ascending i. Args: mask `[L, S]` bool, conf
+    `[L, S]`, max_matches static K. Returns `Matches`.
+    """
+    if mask.ndim != 2:
+        raise ValueError(
+            f"mask must have shape [L, S] (one element; vmap for batches), got {list(mask.shape)}"
+        )
+    if tuple(conf.shape) != tuple(mask.shape):
+        raise ValueError(
+            f"conf must have shape [L, S] = {list(mask.shape)} like mask, got {list(conf.shape)}"
+        )
+    if not isinstance(max_matches, (int, np.integer)) or max_matches <= 0:
+        raise ValueError(f"max_matches must be a positive int (a static size), got {max_matches!r}")
+    row_has = mask.any(axis=-1)  # [L]
+    j_all = jnp.argmax(mask, axis=-1).astype(jnp.int32)  # first True column per row
+    num = row_has.sum().astype(jnp.int32)
+    (i_ids,) = jnp.nonzero(row_has, size=max_matches, fill_value=0)
+    i_ids = i_ids.astype(jnp.int32)
+    valid = jnp.arange(max_matches) < num
+    j_ids = jnp.where(valid, j_all[i_ids], 0)
+    mconf = jnp.where(valid, conf[i_ids, j_ids], jnp.zeros((), conf.dtype))
+    return Matches(i_ids=i_ids, j_ids=j_ids, mconf=mconf, valid=valid, num=num)
