@@ -1,0 +1,182 @@
+"""Exact resume after SIGKILL, checkpoint retention (last N + best) and layout errors.
+
+Run as a script (`python test_resume.py WORKDIR SLEEP`) this file is the tiny training run the
+tests start in a subprocess.
+"""
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+from onepose_jax.train.checkpoint import Checkpointer
+from onepose_jax.train.config import OptimConfig, TrainConfig
+from onepose_jax.train.loop import Task, train
+
+TOTAL = 24  # 48 examples / (4 x accum 2) = 6 steps per epoch, 4 epochs
+
+
+class Net(nnx.Module):
+    def __init__(self, rngs):
+        self.l1 = nnx.Linear(3, 8, rngs=rngs)
+        self.bn = nnx.BatchNorm(8, rngs=rngs)
+        self.l2 = nnx.Linear(8, 1, rngs=rngs)
+
+    def __call__(self, x):
+        return self.l2(jax.nn.relu(self.bn(self.l1(x))))[:, 0]
+
+
+class Data:
+    """y = x.w with per-example noise from the augmentation seed; optional delay per load."""
+
+    def __init__(self, delay: float = 0.0):
+        rng = np.random.default_rng(0)
+        self.x = rng.normal(size=(48, 3)).astype(np.float32)
+        self.y = self.x @ np.array([1.0, -2.0, 0.5], np.float32)
+        self.delay = delay
+
+    def __len__(self):
+        return len(self.x)
+
+    def load(self, indices, seeds):
+        time.sleep(self.delay)
+        noise = np.array([np.random.default_rng(s).normal() * 0.01 for s in seeds], np.float32)
+        return {"x": self.x[indices], "y": self.y[indices] + noise}
+
+
+def loss_fn(model, batch, key):
+    # the key enters the loss so a wrong key after resume changes the result
+    drop = jax.random.bernoulli(key, 0.9, batch["y"].shape)
+    err = jnp.sum(drop * (model(batch["x"]) - batch["y"]) ** 2) / jnp.maximum(drop.sum(), 1)
+    return err, {"mse": err}
+
+
+def run_config(workdir: str) -> TrainConfig:
+    return TrainConfig(
+        optim=OptimConfig(lr=1e-2, milestones_epochs=(2,), warmup_steps=4, clip_norm=1.0, accum_steps=2),
+        batch_size=4,
+        epochs=4,
+        seed=3,
+        workdir=workdir,
+        log_every=1,
+        ckpt_every=3,
+        keep_last=2,
+        val_every=6,
+        best_metric="val_mse",
+        progress=False,
+        tensorboard=False,
+    )
+
+
+def main(workdir: str, delay: float) -> None:
+    data = Data(delay)
+
+    def validate(model, step):
+        return {"val_mse": float(jnp.mean((model(data.x) - data.y) ** 2))}
+
+    res = train(Net(nnx.Rngs(0)), Task(loss_fn, data, validate), run_config(workdir), extra_config={"net": "tiny"})
+    flat = {jax.tree_util.keystr(k): np.asarray(v) for k, v in jax.tree_util.tree_leaves_with_path((res.params, res.rest))}
+    np.savez(Path(workdir) / "final.npz", **flat)
+
+
+def _cmd(workdir, delay):
+    return [sys.executable, __file__, str(workdir), str(delay)]
+
+
+def _train_lines(path):
+    out = []
+    for line in Path(path).read_text().splitlines():
+        rec = json.loads(line)
+        rec.pop("time")
+        rec.pop("samples_per_s", None)
+        out.append(rec)
+    return out
+
+
+def test_sigkill_then_resume_is_bit_exact(tmp_path):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    ref, killed = tmp_path / "ref", tmp_path / "killed"
+    subprocess.run(_cmd(ref, 0.0), check=True, env=env, timeout=300)
+
+    proc = subprocess.Popen(_cmd(killed, 0.1), env=env)
+    ckdir = killed / "checkpoints"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if ckdir.is_dir() and any(p.name.isdigit() for p in ckdir.iterdir()):
+            break
+        time.sleep(0.01)
+    assert proc.poll() is None, "training finished before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    saved = sorted(int(p.name) for p in ckdir.iterdir() if p.name.isdigit())
+    assert saved and max(saved) < TOTAL and not (killed / "final.npz").exists()
+
+    subprocess.run(_cmd(killed, 0.1), check=True, env=env, timeout=300)
+    a, b = np.load(ref / "final.npz"), np.load(killed / "final.npz")
+    assert sorted(a.files) == sorted(b.files) and len(a.files) == 8  # 6 params + BN mean/var
+    for name in a.files:
+        # same program on the same CPU, restored exact float32 values: bitwise equal
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    # identical loss history: the resumed run saw the same batches, keys and lrs
+    assert _train_lines(ref / "metrics.jsonl") == _train_lines(killed / "metrics.jsonl")
+    ref_steps = [r["step"] for r in _train_lines(ref / "metrics.jsonl") if "loss" in r]
+    assert ref_steps == list(range(1, TOTAL + 1))
+    cfg = json.loads((killed / "config.json").read_text())
+    assert cfg["train"]["seed"] == 3 and cfg["extra"] == {"net": "tiny"}
+
+
+def test_keeps_last_n_and_best(tmp_path):
+    ck = Checkpointer(tmp_path / "ck", keep_last=2, best_metric="err", best_mode="min", asynchronous=False)
+    state = {"w": jnp.arange(3.0)}
+    errs = {2: 0.5, 4: 0.1, 6: 0.3, 8: 0.4}
+    for s in range(1, 10):
+        m = {"err": errs[s]} if s in errs else None
+        ck.save(s, {"w": state["w"] + s}, {"step": s, "metrics": m}, m)
+    ck.wait()
+    assert ck.all_steps() == [4, 8, 9]
+    assert ck.best_step() == 4
+    restored, meta = ck.restore(4, state)
+    np.testing.assert_array_equal(np.asarray(restored["w"]), np.arange(3.0) + 4)
+    assert meta == {"step": 4, "metrics": {"err": 0.1}}
+    ck.close()
+
+    ckmax = Checkpointer(tmp_path / "ckmax", keep_last=1, best_metric="acc", best_mode="max", asynchronous=False)
+    for s, acc in ((1, 0.2), (2, 0.9), (3, 0.5), (4, 0.1)):
+        ckmax.save(s, state, {"step": s, "metrics": {"acc": acc}}, {"acc": acc})
+    assert ckmax.all_steps() == [2, 4] and ckmax.best_step() == 2
+    with pytest.raises(KeyError, match="best_metric 'acc'"):
+        ckmax.save(5, state, {"step": 5}, {"other": 1.0})
+    ckmax.close()
+
+
+def test_restore_with_wrong_layout_names_the_checkpoint(tmp_path):
+    ck = Checkpointer(tmp_path / "ck", keep_last=1, asynchronous=False)
+    ck.save(1, {"w": jnp.zeros(3)}, {"step": 1}, None)
+    with pytest.raises(ValueError, match="does not match"):
+        ck.restore(1, {"w": jnp.zeros(3), "extra": jnp.zeros(2)})
+    ck.close()
+
+
+def test_resume_with_other_config_is_refused(tmp_path):
+    data = Data()
+    cfg = dataclasses.replace(run_config(str(tmp_path)), epochs=1, val_every=0, best_metric=None)
+    train(Net(nnx.Rngs(0)), Task(loss_fn, data), cfg)
+    with pytest.raises(ValueError, match="different config"):
+        train(Net(nnx.Rngs(0)), Task(loss_fn, data), dataclasses.replace(cfg, seed=4))
+    # cosmetic fields may change
+    res = train(Net(nnx.Rngs(0)), Task(loss_fn, data), dataclasses.replace(cfg, log_every=5))
+    assert res.start_step == res.step == 6
+
+
+if __name__ == "__main__":
+    main(sys.argv[1], float(sys.argv[2]))
