@@ -143,3 +143,11 @@ def test_summary_sheets_one_per_sequence(tmp_path):
     assert np.any((b > 180) & (r < 80) & (g < 80))  # estimated box visible
     with pytest.raises(ValueError, match="one label per panel"):
         P.write_sequence_sheet(tmp_path / "x.png", [], [], "empty")
+
+
+def test_png_round_trip_keeps_rgb_order(tmp_path):
+    img = np.zeros((4, 5, 3), np.uint8)
+    img[1, 2] = (255, 10, 0)  # red in RGB
+    P.write_png(tmp_path / "x.png", img)
+    back = cv2.cvtColor(cv2.imread(str(tmp_path / "x.png")), cv2.COLOR_BGR2RGB)
+    np.testing.assert_array_equal(back, img)
