@@ -107,7 +107,7 @@ class ObjectModel:
 
 def box_corners(extent: np.ndarray) -> np.ndarray:
     """Corners [8,3] of the axis-aligned box ±extent/2, in the order the OnePose layout writes them."""
-    from .onepose import box_corners_from_extents
+    from .arkit import box_corners_from_extents  # the reference corner order (get_bbox3d)
 
     return np.asarray(box_corners_from_extents(np.asarray(extent, np.float64)), np.float64)
 

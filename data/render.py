@@ -70,7 +70,12 @@ void main() {
         vec3 w = pow(abs(normalize(v_nrm_part)), vec3(4.0));
         w /= (w.x + w.y + w.z);
         vec3 p = v_pos_part / u_tex_scale;
-        albedo *= w.x * texture(u_tex, p.yz).rgb + w.y * texture(u_tex, p.xz).rgb + w.z * texture(u_tex, p.xy).rgb;
+        // skip planes with negligible weight: a software rasteriser pays for every texture fetch
+        vec3 t = vec3(0.0);
+        if (w.x > 0.01) t += w.x * texture(u_tex, p.yz).rgb;
+        if (w.y > 0.01) t += w.y * texture(u_tex, p.xz).rgb;
+        if (w.z > 0.01) t += w.z * texture(u_tex, p.xy).rgb;
+        albedo *= t / max(dot(w, vec3(greaterThan(w, vec3(0.01)))), 1e-6);
     }
     vec3 n = normalize(v_nrm_cam);
     vec3 to_eye = normalize(-v_pos_cam);
@@ -267,7 +272,6 @@ class Renderer:
             tex.repeat_x = tex.repeat_y = True
             tex.build_mipmaps()
             tex.filter = (self._gl.LINEAR_MIPMAP_LINEAR, self._gl.LINEAR)
-            tex.anisotropy = 8.0
             self._textures[key] = (image, tex)  # keep the array alive so its id is not reused
         return self._textures[key][1]
 
@@ -301,8 +305,10 @@ class Renderer:
             s = supersample
             fine, _, _ = self._pass(drawables, supersampled_K(K, s), T, width * s, height * s, lighting, near, far,
                                     background)
-            color = fine.reshape(height, s, width, s, 3).astype(np.float32).mean(axis=(1, 3))
-            color = np.round(color).astype(np.uint8)
+            import cv2
+
+            # INTER_AREA with an integer factor is the mean over each s x s block
+            color = cv2.resize(fine, (width, height), interpolation=cv2.INTER_AREA)
         return RenderOutput(color=color, depth=depth, label=label)
 
     def _pass(self, drawables, K, T_cam_world, width, height, lighting, near, far, background):
@@ -344,3 +350,34 @@ class Renderer:
         lab = np.frombuffer(label_tex.read(), np.float32).reshape(height, width)
         dwin = np.frombuffer(depth_tex.read(), np.float32).reshape(height, width)
         return (rgba[..., :3].copy(), linearize_depth(dwin, near, far), np.rint(lab).astype(np.int32))
+
+
+def raycast_depth(K: np.ndarray, T_cam_world: np.ndarray, triangles_world: np.ndarray,
+                  pixels: np.ndarray) -> np.ndarray:
+    """CPU reference: camera z (m) of the nearest triangle hit by the ray through each pixel centre.
+
+    K [3,3], T_cam_world [4,4]; triangles_world [F,3,3] (world points); pixels [n,2] (x, y), OpenCV
+    convention. Returns [n] float64, 0 where a ray hits nothing. Moller-Trumbore, independent of OpenGL:
+    tests use it to check the rasterised depth.
+    """
+    tri = np.asarray(triangles_world, np.float64) @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    p = np.asarray(pixels, np.float64)
+    rays = np.c_[p, np.ones(len(p))] @ np.linalg.inv(K).T  # z component 1: the ray parameter is camera z
+    v0, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    out = np.zeros(len(p))
+    for start in range(0, len(p), 64):
+        d = rays[start:start + 64, None, :]  # [m,1,3]
+        h = np.cross(d, e2[None])
+        a = np.einsum("mfk,fk->mf", h, e1)
+        ok = np.abs(a) > 1e-15
+        inv = np.where(ok, 1.0 / np.where(ok, a, 1.0), 0.0)
+        s = -v0[None]  # ray origin is the camera centre (0, 0, 0)
+        u = inv * np.einsum("mfk,mfk->mf", np.broadcast_to(s, h.shape), h)
+        q = np.cross(np.broadcast_to(s, h.shape), e1[None])
+        v = inv * np.einsum("mfk,mfk->mf", np.broadcast_to(d, q.shape), q)
+        t = inv * np.einsum("fk,mfk->mf", e2, q)
+        hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
+        t = np.where(hit, t, np.inf)
+        best = t.min(axis=1)
+        out[start:start + 64] = np.where(np.isfinite(best), best, 0.0)
+    return out

@@ -1,0 +1,220 @@
+"""Build a whole rendered capture of one object in the OnePose layout: a reference and a test sequence.
+
+Per object folder ``<out>/<dir_name>/``: ``box3d_corners.txt`` (object frame, m), ``model.ply`` (the object's
+mesh in the object frame, m, for ADD metrics), ``diameter.txt`` (m), ``render.json`` (spec, seed, per-sequence
+scene choices). Per sequence ``<name>-1`` (reference) and ``<name>-2`` (test), written by ``data/onepose.py``:
+``color/`` 512x512 crops around the projected box (SPEC 4) with ``intrin_ba/`` K_crop, ``poses_ba/`` T_cam_obj,
+``color_full/`` full frames with ``intrin/`` K, ``reproj_box/`` projected corners, and for checking
+``depth/`` (full frame, uint16 PNG, depth_m = png / 10000, 0 = nothing or beyond 6.5535 m) and ``mask/``
+(full frame, uint8 PNG 0/255, the visible part of the object: occluders excluded).
+
+The test sequence differs from the reference one in background, lighting and camera path.
+"""
+
+from __future__ import annotations
+
+import json
+import zlib
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from .objects import ObjectModel, ObjectSpec, build_object
+from .render import Drawable, Renderer
+from .scenes import (
+    BACKGROUNDS,
+    LABEL_OBJECT,
+    LIGHTINGS,
+    PathConfig,
+    apply_degradation,
+    background,
+    draw_degradation,
+    handheld_path,
+    lighting,
+    occluder,
+)
+
+DEPTH_SCALE = 10000.0  # depth PNG units per metre (0.1 mm)
+
+
+@dataclass(frozen=True)
+class CaptureConfig:
+    """How to render captures.
+
+    frames: frames per sequence; full_size: (W, H) of full frames; crop_size: side of the crops; fov_x_deg:
+    horizontal field of view of the full frames; supersample: colour anti-aliasing factor; crop_style:
+    'reference' (black outside the projected box and the full frame, as the reference's two-stage crop,
+    SPEC 4) or 'render' (scene content everywhere); degrade: strength of noise/blur/exposure (0 = none);
+    occluder_test / occluder_reference: place a post beside the object in that sequence; path: camera path.
+    """
+
+    frames: int = 16
+    full_size: tuple[int, int] = (640, 480)
+    crop_size: int = 512
+    fov_x_deg: float = 60.0
+    supersample: int = 1
+    crop_style: str = "reference"
+    degrade: float = 1.0
+    occluder_test: bool = True
+    occluder_reference: bool = False
+    path: PathConfig = field(default_factory=PathConfig)
+
+    def __post_init__(self) -> None:
+        if self.frames < 1:
+            raise ValueError(f"frames must be >= 1, got {self.frames}")
+        if self.crop_style not in ("reference", "render"):
+            raise ValueError(f"crop_style must be 'reference' or 'render', got {self.crop_style!r}")
+        if min(self.full_size) < 16 or self.crop_size < 16:
+            raise ValueError(f"images must be at least 16 px, got full {self.full_size}, crop {self.crop_size}")
+
+
+PRESETS = {
+    "default": CaptureConfig(),
+    # small and clean: for tests and quick looks
+    "tiny": CaptureConfig(frames=4, full_size=(160, 120), crop_size=64, supersample=1, degrade=0.0),
+}
+
+
+@dataclass(frozen=True)
+class SequencePlan:
+    """Scene choices of one sequence (recorded in render.json)."""
+
+    name: str
+    background: str
+    lighting: str
+    occluder: bool
+    seed: list[int]
+
+
+def full_intrinsics(config: CaptureConfig) -> np.ndarray:
+    """K [3,3] of the full frames: square pixels, principal point at the image centre."""
+    w, h = config.full_size
+    f = 0.5 * w / np.tan(np.radians(config.fov_x_deg) / 2)
+    return np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+
+
+def project(K: np.ndarray, T_cam_obj: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Pixels [n,2] of object points [n,3] seen by camera K [3,3] at pose T_cam_obj [4,4]."""
+    X = points @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
+    if np.any(X[:, 2] <= 0):
+        raise ValueError("a point lies behind the camera")
+    x = X @ K.T
+    return x[:, :2] / x[:, 2:]
+
+
+def plan_sequences(spec: ObjectSpec, seed: int) -> list[SequencePlan]:
+    """Reference and test scene choices: different background and lighting, each drawn from the seed."""
+    base = [int(seed), zlib.crc32(spec.name.encode())]
+    rng = np.random.default_rng(base)
+    bg = rng.choice(len(BACKGROUNDS), size=2, replace=False)
+    lt = rng.choice(len(LIGHTINGS), size=2, replace=False)
+    return [SequencePlan(f"{spec.name}-{k + 1}", BACKGROUNDS[bg[k]], LIGHTINGS[lt[k]], False, base + [k + 1])
+            for k in range(2)]
+
+
+def _mesh_ply(model: ObjectModel, path: Path) -> float:
+    """Write the object's mesh (object frame, m) as PLY; returns its diameter (largest vertex distance)."""
+    import trimesh
+
+    parts = []
+    for mesh, _, T in model.parts:
+        parts.append(trimesh.Trimesh(mesh.vertices @ T[:3, :3].T + T[:3, 3], mesh.faces, process=False))
+    merged = trimesh.util.concatenate(parts)
+    merged.merge_vertices()
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(merged.export(file_type="ply", encoding="binary"))
+    tmp.replace(path)
+    hull = merged.convex_hull.vertices
+    d = np.linalg.norm(hull[:, None] - hull[None], axis=-1)
+    return float(d.max())
+
+
+def _reference_valid(bc, full_size: tuple[int, int]) -> np.ndarray:
+    """Crop pixels [S,S] the reference's two-stage crop fills from the image (the rest is black)."""
+    w, h = full_size
+    return bc.image(np.full((h, w), 255, np.uint8), interpolation=0) > 0
+
+
+def render_sequence(renderer: Renderer, model: ObjectModel, plan: SequencePlan, seq_dir: Path,
+                    config: CaptureConfig) -> dict:
+    """Render and write one sequence; returns a summary dict (frames, timings, mean box size)."""
+    from .arkit import write_intrinsics_txt
+    from .crop import crop_from_corners
+    from .onepose import write_frame
+
+    rng = np.random.default_rng(plan.seed)
+    ext = model.extent
+    floor_z = -0.5 * float(ext[2])
+    radius = 0.5 * float(np.linalg.norm(ext))
+    K = full_intrinsics(config)
+    w, h = config.full_size
+    fov_y = 2 * np.arctan(0.5 * h / K[1, 1])
+    poses = handheld_path(rng, config.frames, radius=radius, fov_y=fov_y, config=config.path)
+    far_cam = float(np.linalg.norm(poses[:, :3, 3], axis=1).max())
+    scene = background(plan.background, rng, floor_z=floor_z, keep_out=far_cam + 0.05)
+    if plan.occluder:
+        scene.append(occluder(rng, extent=ext, floor_z=floor_z))
+    light = lighting(plan.lighting, rng)
+    obj = [Drawable(m, mat, T, LABEL_OBJECT) for m, mat, T in model.parts]
+    drawables = obj + scene
+    bg_colour = tuple(float(v) for v in rng.uniform(0.0, 0.3, 3))
+    write_intrinsics_txt(seq_dir, K)
+    widths = []
+    for i, T in enumerate(poses):
+        corners_2d = project(K, T, model.box3d_corners)
+        bc = crop_from_corners(corners_2d, config.crop_size)
+        K_crop = bc.intrinsics(K)
+        full = renderer.render(drawables, K, T, (w, h), light, background=bg_colour, supersample=config.supersample)
+        crop = renderer.render(drawables, K_crop, T, (config.crop_size, config.crop_size), light,
+                               background=bg_colour, supersample=config.supersample)
+        crop_rgb = crop.color
+        if config.crop_style == "reference":
+            crop_rgb = np.where(_reference_valid(bc, (w, h))[..., None], crop_rgb, 0).astype(np.uint8)
+        deg = draw_degradation(rng, config.degrade)
+        full_rgb = apply_degradation(full.color, deg, rng)
+        crop_rgb = apply_degradation(crop_rgb, deg, rng, pixel_scale=float(K_crop[0, 0] / K[0, 0]))
+        depth = np.rint(full.depth.astype(np.float64) * DEPTH_SCALE)
+        depth = np.where(depth <= 65535, depth, 0).astype(np.uint16)
+        mask = np.where(full.label == LABEL_OBJECT, 255, 0).astype(np.uint8)
+        write_frame(seq_dir, i, crop_rgb[..., ::-1], K_crop, T, image_full=full_rgb[..., ::-1], K_full=K,
+                    reproj_box=corners_2d, extras={"depth": depth, "mask": mask})
+        widths.append(float(bc.box[2] - bc.box[0]))
+    return {"sequence": plan.name, "frames": int(len(poses)), "background": plan.background,
+            "lighting": plan.lighting, "occluder": plan.occluder, "mean_box_width_px": float(np.mean(widths))}
+
+
+def object_dir_name(index: int, spec: ObjectSpec) -> str:
+    """OnePose-style object folder name ``<4-digit id>-<name>-<category>``."""
+    return f"{index:04d}-{spec.name}-{'textured' if spec.textured else 'lowtexture'}"
+
+
+def render_capture(spec: ObjectSpec, obj_dir: str | Path, *, seed: int, config: CaptureConfig = PRESETS["default"],
+                   renderer: Renderer | None = None) -> dict:
+    """Render the reference (``<name>-1``) and test (``<name>-2``) sequences of ``spec`` into ``obj_dir``.
+
+    Deterministic: the same spec, seed and config give byte-identical files. Returns a summary dict.
+    """
+    from .onepose import write_box
+
+    obj_dir = Path(obj_dir)
+    obj_dir.mkdir(parents=True, exist_ok=True)
+    model = build_object(spec)
+    plans = plan_sequences(spec, seed)
+    plans = [replace(plans[0], occluder=config.occluder_reference), replace(plans[1], occluder=config.occluder_test)]
+    own = renderer is None
+    renderer = Renderer() if own else renderer
+    try:
+        write_box(obj_dir, model.box3d_corners)
+        diameter = _mesh_ply(model, obj_dir / "model.ply")
+        (obj_dir / "diameter.txt").write_text(f"{diameter!r}\n")
+        seqs = [render_sequence(renderer, model, p, obj_dir / p.name, config) for p in plans]
+    finally:
+        if own:
+            renderer.release()
+    meta = {"spec": asdict(spec), "seed": int(seed), "textured": spec.textured, "extent_m": model.extent.tolist(),
+            "diameter_m": diameter, "config": asdict(config), "sequences": [asdict(p) for p in plans]}
+    tmp = obj_dir / "render.json.tmp"
+    tmp.write_text(json.dumps(meta, indent=1, sort_keys=True))
+    tmp.replace(obj_dir / "render.json")
+    return {"object": obj_dir.name, "extent_m": [round(v, 4) for v in model.extent.tolist()], "sequences": seqs}
