@@ -218,3 +218,60 @@ def render_capture(spec: ObjectSpec, obj_dir: str | Path, *, seed: int, config: 
     tmp.write_text(json.dumps(meta, indent=1, sort_keys=True))
     tmp.replace(obj_dir / "render.json")
     return {"object": obj_dir.name, "extent_m": [round(v, 4) for v in model.extent.tolist()], "sequences": seqs}
+
+
+BUNDLED = Path(__file__).resolve().parent / "bundled"
+
+
+@dataclass(frozen=True)
+class BundledObject:
+    """One object of a bundled set: its OnePose folder id, split ('train' or 'val') and spec."""
+
+    id: int
+    split: str
+    spec: ObjectSpec
+
+    @property
+    def dir_name(self) -> str:
+        return object_dir_name(self.id, self.spec)
+
+
+@dataclass(frozen=True)
+class BundledSet:
+    """A bundled object set (``data/bundled/<name>.json``): objects with their split, default seed and preset."""
+
+    name: str
+    seed: int
+    preset: str
+    objects: tuple[BundledObject, ...]
+
+    def split(self, which: str) -> list[BundledObject]:
+        """The objects of one split ('train' or 'val')."""
+        return [o for o in self.objects if o.split == which]
+
+
+def load_bundled(name: str = "default") -> BundledSet:
+    """Read ``data/bundled/<name>.json``; errors name the file and the bad entry."""
+    path = BUNDLED / f"{name}.json"
+    if not path.is_file():
+        known = sorted(p.stem for p in BUNDLED.glob("*.json"))
+        raise FileNotFoundError(f"no bundled set {name!r} ({path} missing); known sets: {known}")
+    raw = json.loads(path.read_text())
+    objects, seen = [], set()
+    for k, entry in enumerate(raw["objects"]):
+        entry = dict(entry)
+        try:
+            oid, split = int(entry.pop("id")), entry.pop("split")
+            for key in ("aspect", "color"):
+                if key in entry:
+                    entry[key] = tuple(float(v) for v in entry[key])
+            spec = ObjectSpec(**entry)
+        except (KeyError, TypeError, ValueError) as err:
+            raise ValueError(f"{path}: object entry {k}: {err}") from err
+        if split not in ("train", "val"):
+            raise ValueError(f"{path}: object {spec.name!r}: split must be 'train' or 'val', got {split!r}")
+        if spec.name in seen or oid in {o.id for o in objects}:
+            raise ValueError(f"{path}: duplicate object name or id at entry {k} ({spec.name!r}, {oid})")
+        seen.add(spec.name)
+        objects.append(BundledObject(oid, split, spec))
+    return BundledSet(raw["name"], int(raw["seed"]), raw["preset"], tuple(objects))
