@@ -1,0 +1,148 @@
+"""Rendered captures: the OnePose reader accepts them, their ground truth is exact, same seed same files."""
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from onepose_jax.cli.render import run as render_cli
+from onepose_jax.data import onepose as op
+from onepose_jax.data.objects import ObjectSpec, build_object
+from onepose_jax.data.render import Renderer, raycast_depth
+from onepose_jax.data.synth import DEPTH_SCALE, PRESETS, load_bundled, render_capture
+
+TINY = replace(PRESETS["tiny"], frames=3, occluder_test=False)
+SPEC = ObjectSpec("duck", "mesh:duck", 0.15, "asset")
+# Depth PNGs hold 0.1 mm steps: rounding is at most 0.05 mm, and the rendered depth agrees with the ray
+# cast to 5 um (tests/data/test_render_geometry.py), so 0.06 mm bounds the stored error.
+PNG_DEPTH_TOL_M = 0.5 / DEPTH_SCALE + 1e-5
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    r = Renderer()
+    yield r
+    r.release()
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory, renderer):
+    out = tmp_path_factory.mktemp("cap") / "0001-duck-textured"
+    render_capture(SPEC, out, seed=5, config=TINY, renderer=renderer)
+    return out
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_reader_accepts_capture_and_layout_is_complete(capture):
+    obj = op.read_object(capture)
+    assert [p.name for p in obj.sequence_dirs] == ["duck-1", "duck-2"]
+    model = build_object(SPEC)
+    np.testing.assert_array_equal(obj.box_corners, model.box3d_corners)
+    for i in (0, -1):
+        seq = obj.sequence(i, extras=("depth", "mask"), decode_images=True)
+        assert len(seq) == TINY.frames
+        assert seq.K_full is not None and seq.full_image_paths is not None and seq.reproj_box is not None
+        crop = cv2.imread(str(seq.image_paths[0]), cv2.IMREAD_UNCHANGED)
+        full = cv2.imread(str(seq.full_image_paths[0]), cv2.IMREAD_UNCHANGED)
+        assert crop.shape == (TINY.crop_size, TINY.crop_size, 3) and full.shape == (120, 160, 3)
+        depth = op.read_extra(seq.extra_paths["depth"][0])
+        mask = op.read_extra(seq.extra_paths["mask"][0])
+        assert depth.dtype == np.uint16 and depth.shape == (120, 160)
+        assert mask.dtype == np.uint8 and set(np.unique(mask)) <= {0, 255} and (mask == 255).any()
+        # the stored box projection is the box seen through the stored K and pose
+        for k in range(len(seq)):
+            X = obj.box_corners @ seq.T_cam_obj[k, :3, :3].T + seq.T_cam_obj[k, :3, 3]
+            uv = X @ seq.K_full[k].T
+            np.testing.assert_allclose(seq.reproj_box[k], uv[:, :2] / uv[:, 2:], atol=1e-9)
+    meta = json.loads((capture / "render.json").read_text())
+    ref, test = meta["sequences"]
+    assert ref["background"] != test["background"] and ref["lighting"] != test["lighting"]
+    assert float((capture / "diameter.txt").read_text()) == pytest.approx(np.linalg.norm(model.extent), rel=0.3)
+
+
+def test_written_poses_are_rigid_and_paths_turn_around_the_object(capture):
+    for name in ("duck-1", "duck-2"):
+        seq = op.read_sequence(capture / name)
+        R = seq.T_cam_obj[:, :3, :3]
+        np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+        np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
+        np.testing.assert_array_equal(seq.T_cam_obj[:, 3], np.broadcast_to([0, 0, 0, 1.0], (len(seq), 4)))
+        centres = -np.einsum("nji,nj->ni", R, seq.T_cam_obj[:, :3, 3])  # camera centres in the object frame
+        az = np.unwrap(np.arctan2(centres[:, 1], centres[:, 0]))
+        assert abs(az[-1] - az[0]) > 2 * np.pi * (len(seq) - 1) / len(seq) * 0.8  # most of a full turn
+        assert np.all(centres[:, 2] > 0)  # above the support plane
+
+
+def test_mask_and_depth_files_agree_with_mesh(capture):
+    model = build_object(SPEC)
+    mesh, _, T_part = model.parts[0]
+    verts = mesh.vertices @ T_part[:3, :3].T + T_part[:3, 3]
+    normals = mesh.normals @ T_part[:3, :3].T
+    tris = verts[mesh.faces]
+    seq = op.read_sequence(capture / "duck-1", extras=("depth", "mask"))
+    checked = 0
+    for k in range(len(seq)):
+        K, T = seq.K_full[k], seq.T_cam_obj[k]
+        mask = op.read_extra(seq.extra_paths["mask"][k]) > 0
+        depth = op.read_extra(seq.extra_paths["depth"][k]).astype(np.float64) / DEPTH_SCALE
+        Xc = verts @ T[:3, :3].T + T[:3, 3]
+        facing = np.einsum("nk,nk->n", normals @ T[:3, :3].T, -Xc / np.linalg.norm(Xc, axis=1)[:, None]) > 0.2
+        uv = Xc @ K.T
+        uv = uv[:, :2] / uv[:, 2:]
+        keep = np.nonzero(facing & (uv.min(1) > 1) & (uv[:, 0] < 158) & (uv[:, 1] < 118))[0]
+        unhidden = raycast_depth(K, T, tris, uv[keep]) >= Xc[keep, 2] * (1 - 1e-6) - 1e-7
+        px = np.rint(uv[keep[unhidden]]).astype(int)
+        grown = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        assert grown[px[:, 1], px[:, 0]].all()  # visible vertices inside the mask, 1 px boundary
+        inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        px = px[inner[px[:, 1], px[:, 0]]]
+        ref = raycast_depth(K, T, tris, px.astype(float))
+        np.testing.assert_allclose(depth[px[:, 1], px[:, 0]], ref, rtol=0, atol=PNG_DEPTH_TOL_M)
+        checked += len(px)
+    assert checked > 20
+
+
+def test_same_seed_same_files_other_seed_other_files(tmp_path, renderer, capture):
+    again = tmp_path / "again"
+    render_capture(SPEC, again, seed=5, config=TINY, renderer=renderer)
+    a, b = _files(capture), _files(again)
+    assert a.keys() == b.keys()
+    assert [k for k in a if a[k] != b[k]] == []
+    other = tmp_path / "other"
+    render_capture(SPEC, other, seed=6, config=TINY, renderer=renderer)
+    c = _files(other)
+    assert a["duck-1/poses_ba/0.txt"] != c["duck-1/poses_ba/0.txt"]
+    assert a["duck-1/color/0.png"] != c["duck-1/color/0.png"]
+
+
+def test_bundled_set_definition():
+    bundle = load_bundled("default")
+    assert len(bundle.objects) >= 12
+    train, val = bundle.split("train"), bundle.split("val")
+    assert train and val and not {o.spec.name for o in train} & {o.spec.name for o in val}
+    for part in (train, val):
+        assert any(o.spec.textured for o in part) and any(not o.spec.textured for o in part)
+    assert all(0.05 <= o.spec.size_m <= 0.30 for o in bundle.objects)
+    assert len({o.dir_name for o in bundle.objects}) == len(bundle.objects)
+    with pytest.raises(FileNotFoundError, match="no bundled set"):
+        load_bundled("nope")
+
+
+def test_cli_renders_and_reader_accepts(tmp_path, capsys):
+    out = tmp_path / "set"
+    rc = render_cli(["--out", str(out), "--objects", "cereal,stone", "--frames", "2", "--preset", "tiny"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "0002-cereal-textured" in text and "0013-stone-lowtexture" in text and "wrote 2 objects" in text
+    summary = json.loads((out / "render_summary.json").read_text())
+    assert summary["split"] == {"train": ["0002-cereal-textured"], "val": ["0013-stone-lowtexture"]}
+    for name in summary["split"]["train"] + summary["split"]["val"]:
+        obj = op.read_object(out / name)
+        assert all(len(op.read_sequence(p, extras=("depth", "mask"))) == 2 for p in obj.sequence_dirs)
+    assert render_cli(["--out", str(out), "--objects", "teapot"]) == 2
+    assert "no object 'teapot'" in capsys.readouterr().out
