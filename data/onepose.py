@@ -103,6 +103,17 @@ def _load_matrix(path: Path, shape: tuple[int, int], what: str) -> np.ndarray:
     return m
 
 
+def _load_pose(path: Path, accept_3x4: bool) -> np.ndarray:
+    if accept_3x4:
+        try:
+            m = np.loadtxt(path, dtype=np.float64, ndmin=2)
+        except (OSError, ValueError):
+            m = None
+        if m is not None and m.shape == (3, 4):
+            return np.concatenate([m, [[0.0, 0.0, 0.0, 1.0]]])
+    return _load_matrix(path, (4, 4), "pose")
+
+
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
 
 
@@ -324,6 +335,7 @@ def read_sequence(
     extras: Iterable[str] = (),
     decode_images: bool = False,
     rigid_tol: float = RIGID_TOL,
+    accept_3x4_poses: bool = False,
 ) -> Sequence:
     """Read and validate a sequence folder; raises CaptureError naming the file and the problem.
 
@@ -331,6 +343,7 @@ def read_sequence(
     the requested ``extras`` folders must hold every frame (they may hold more, e.g. all video frames).
     Images get a header check (a full decode with ``decode_images``). An ``intrin/`` that is the same folder
     as ``intrin_ba/`` (the reference's symlink for un-refined captures) is not taken as full-image K.
+    ``accept_3x4_poses``: also read [R|t] pose files (LINEMOD's, kept as is by the reference's converter).
     """
     seq = Path(seq_dir)
     color = seq / COLOR
@@ -351,7 +364,7 @@ def read_sequence(
         check_image_file(images[n], decode_images)
     K_crop = np.stack([check_intrinsics(_load_matrix(p, (3, 3), "intrinsics"), p)
                        for p in (found[INTRIN_CROP][n] for n in names)])
-    T = np.stack([check_pose(_load_matrix(p, (4, 4), "pose"), p, rigid_tol)
+    T = np.stack([check_pose(_load_pose(p, accept_3x4_poses), p, rigid_tol)
                   for p in (found[POSES][n] for n in names)])
 
     K_full = None
