@@ -202,13 +202,15 @@ class _RestrictedUnpickler(pickle.Unpickler):
         self._placeholders: dict[tuple[str, str], type] = {}
 
     def find_class(self, module: str, name: str) -> Any:
+        # Python 2 names that protocol 0-2 pickles may carry (the base class maps these only when not overridden)
+        module = {"copy_reg": "copyreg", "__builtin__": "builtins"}.get(module, module)
         if (module, name) in _ALLOWED:
             return _ALLOWED[(module, name)]
         if module in ("torch", "torch.storage", "torch.cuda") and name in _STORAGE_DTYPES:
             return _DType(_STORAGE_DTYPES[name])
         if module == "torch" and name in _TORCH_DTYPES:
             return _DType(_TORCH_DTYPES[name])
-        if module in ("builtins", "__builtin__") and name in _SAFE_BUILTINS:
+        if module == "builtins" and name in _SAFE_BUILTINS:
             return _SAFE_BUILTINS[name]
         key = (module, name)
         if key not in self._placeholders:

@@ -231,3 +231,26 @@ def test_non_state_dict_contents(tmp_path):
     (tmp_path / "tensor.pth").write_bytes(buf.getvalue())
     obj, _ = read_torch_file(tmp_path / "tensor.pth")
     assert np.array_equal(obj, np.ones(2, np.float32))
+
+
+class _Config(dict):
+    """A dict subclass, like yacs CfgNode / Lightning AttributeDict in a checkpoint's hyper-parameters."""
+
+
+class _Steps(list):
+    pass
+
+
+@pytest.mark.parametrize("protocol", [0, 2])
+def test_unresolved_containers_keep_their_contents(tmp_path, protocol):
+    cfg = _Config(lr=0.1, nested=_Config(depth=3))
+    cfg.frozen = True
+    payload = pickle.dumps({"hyper_parameters": cfg, "steps": _Steps([1, 2]), "state_dict": {}}, protocol=protocol)
+    with zipfile.ZipFile(tmp_path / "hp.ckpt", "w") as zf:
+        zf.writestr("archive/data.pkl", payload)
+    obj, _ = read_torch_file(tmp_path / "hp.ckpt")
+    hp = obj["hyper_parameters"]
+    assert isinstance(hp, UnknownObject) and hp.name == "_Config"
+    contents = hp.items or (hp.args[-1] if hp.args else {})
+    assert contents["lr"] == 0.1 and isinstance(contents["nested"], UnknownObject)
+    assert obj["steps"].list_items == [1, 2] or obj["steps"].args[-1] == [1, 2]

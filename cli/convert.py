@@ -1,0 +1,123 @@
+"""`onepose convert`: a reference PyTorch checkpoint (.ckpt / .pth) -> our orbax checkpoint directory.
+
+Reads the file without torch, detects (or takes) the model kind, maps the state_dict onto the model by the
+naming rule with exact key and shape checks, and writes the arrays plus the config with `save_model`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import shlex
+import sys
+from pathlib import Path
+
+COMMAND = "convert"
+HELP = "convert a reference PyTorch checkpoint (LoFTR, SfM LoFTR, OnePose++ matcher) to our weights"
+
+_KINDS = ("auto", "loftr_outdoor", "loftr_sfm", "matcher")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="onepose convert",
+        description="Convert a reference PyTorch checkpoint (.ckpt / .pth, read without torch) to an onepose "
+                    "checkpoint directory (orbax arrays + config JSON), with exact key and shape checks.",
+        epilog="Kinds: loftr_outdoor = official LoFTR outdoor (preset LOFTR_OUTDOOR), loftr_sfm = OnePose++'s "
+               "SfM LoFTR, LoFTR_wsize9.ckpt (LOFTR_SFM), matcher = OnePose++ 2D-3D matcher (MATCHER). "
+               "'auto' tells them apart by their keys; it cannot see LoFTR's positional-encoding fix (no "
+               "parameters), so a buggy-PE outdoor checkpoint needs --preset.")
+    p.add_argument("--input", required=True, type=Path, help="torch checkpoint (.ckpt Lightning or .pth state_dict)")
+    p.add_argument("--output", required=True, type=Path, help="directory to write (must not exist, see --overwrite)")
+    p.add_argument("--model", default="auto", choices=_KINDS, help="model kind (default: detect from the keys)")
+    p.add_argument("--preset", default=None,
+                   help="config preset in onepose_jax.nets.configs to use instead of the kind's reference size")
+    p.add_argument("--strip-prefix", default="matcher.",
+                   help="key prefix to remove (the Lightning attribute; default 'matcher.'; '' for none)")
+    p.add_argument("--temp-bug-fix", default="preset", choices=("preset", "true", "false"),
+                   help="positional-encoding variant (SPEC 1.4): the preset's, fixed (true) or buggy (false)")
+    p.add_argument("--overwrite", action="store_true", help="replace --output if it exists")
+    return p
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _config_for(kind: str, preset: str | None):
+    from onepose_jax.nets import configs
+    from onepose_jax.nets.convert import model_class_and_preset
+
+    cls, config = model_class_and_preset(kind)
+    if preset is None:
+        return cls, config, None
+    chosen = getattr(configs, preset, None)
+    if chosen is None or not preset.isupper():
+        names = sorted(n for n, v in vars(configs).items() if n.isupper() and isinstance(v, type(config)))
+        raise ValueError(f"unknown preset {preset!r}; presets for {kind}: {names}")
+    if type(chosen) is not type(config):
+        raise ValueError(f"preset {preset} is a {type(chosen).__name__}, but {kind} needs a {type(config).__name__}")
+    return cls, chosen, preset
+
+
+def convert(args: argparse.Namespace) -> str:
+    """Run the conversion; returns the summary text (raises the library's errors on bad input)."""
+    from flax import nnx
+    from onepose_jax.nets.checkpoint import save_model
+    from onepose_jax.nets.convert import MODEL_KINDS, abstract_model, convert_state_dict, detect_model_kind
+    from onepose_jax.nets.torch_reader import load_torch_checkpoint
+
+    if args.output.exists() and not args.overwrite:
+        raise FileExistsError(f"{args.output}: already exists (pass --overwrite to replace it)")
+    ckpt = load_torch_checkpoint(args.input)
+    strip = args.strip_prefix or None
+    kind = detect_model_kind(ckpt.state_dict, strip=strip) if args.model == "auto" else args.model
+    cls, config, preset = _config_for(kind, args.preset)
+    if args.temp_bug_fix != "preset":
+        config = dataclasses.replace(config, temp_bug_fix=args.temp_bug_fix == "true")
+    # Shapes only: the converted arrays replace every Param/BatchStat, so no random init is needed.
+    model = abstract_model(cls, config)
+    state, report = convert_state_dict(model, ckpt.state_dict, strip=strip)
+    nnx.update(model, state)
+    preset = preset or MODEL_KINDS[kind][2]
+    metadata = {
+        "converted_from": str(args.input.resolve()), "source_sha256": _sha256(args.input),
+        "source_format": ckpt.format, "source_container": ckpt.container, "model_kind": kind, "preset": preset,
+        "temp_bug_fix": config.temp_bug_fix,
+        "reference": MODEL_KINDS[kind][3], "n_tensors": report.n_tensors, "n_values": report.n_values,
+        "dropped_keys": list(report.dropped),
+        "command": shlex.join(["onepose", "convert", *getattr(args, "argv", [])]),
+    }
+    for key in ("epoch", "global_step"):
+        if isinstance(ckpt.extras.get(key), int):
+            metadata[f"source_{key}"] = ckpt.extras[key]
+    out = save_model(args.output, model, config, metadata=metadata, overwrite=args.overwrite)
+    extra = f", epoch {metadata['source_epoch']}" if "source_epoch" in metadata else ""
+    return "\n".join([
+        f"read    {args.input} ({ckpt.format} format, {ckpt.container}{extra}): {len(ckpt.state_dict)} tensors",
+        f"model   {kind} -> {cls.__name__} with preset {preset} ({MODEL_KINDS[kind][3]})"
+        + (" [detected from the keys]" if args.model == "auto" else ""),
+        f"loaded  {report.n_tensors} tensors, {report.n_values:,} values; "
+        f"dropped {len(report.dropped)} BatchNorm num_batches_tracked",
+        f"wrote   {out}",
+    ])
+
+
+def run(argv: list[str]) -> int:
+    args = _parser().parse_args(argv)
+    args.argv = list(argv)
+    from onepose_jax.nets.checkpoint import CheckpointError
+    from onepose_jax.nets.torch_reader import TorchCheckpointError
+
+    try:
+        print(convert(args))
+    except (TorchCheckpointError, CheckpointError, FileExistsError, ValueError) as err:
+        # ConversionError (a ValueError) lists every missing / unexpected / mis-shaped key.
+        print(f"onepose convert: error: {err}", file=sys.stderr)
+        return 1
+    return 0
