@@ -248,15 +248,19 @@ def save_model(path: str | Path, model: nnx.Module, config: Any, *, metadata: di
     return _atomic_dir(Path(path), overwrite, write)
 
 
-def load_model(path: str | Path, *, trusted_modules: tuple[str, ...] = TRUSTED_MODULES,
-               seed: int = 0) -> tuple[nnx.Module, Any]:
+def load_model(path: str | Path, *, trusted_modules: tuple[str, ...] = TRUSTED_MODULES, seed: int = 0,
+               expected_sha256: str | None = None) -> tuple[nnx.Module, Any]:
     """Rebuild the model saved by `save_model` from its config and load its arrays: returns (model, config).
 
-    Raises `CheckpointError` for a missing or malformed directory and when the stored arrays do not match the
-    model its config builds (every missing, unexpected and mis-shaped array is named).
+    `seed` only seeds the throw-away init (every Param/BatchStat is replaced). With `expected_sha256` (shipped
+    weights) the directory's `checkpoint_sha256` must match. Raises `CheckpointError` for a missing, malformed
+    or altered directory and when the stored arrays do not match the model its config builds (every missing,
+    unexpected and mis-shaped array is named).
     """
     path = Path(path).absolute()
     manifest = read_manifest(path)
+    if expected_sha256 is not None and (digest := checkpoint_sha256(path)) != expected_sha256.lower():
+        raise CheckpointError(f"{path}: sha256 {digest} differs from the expected {expected_sha256}")
     if not manifest.get("model") or manifest.get("config") is None:
         raise CheckpointError(f"{path}: holds a bare parameter tree (save_params); use load_params")
     config = decode_config(manifest["config"], trusted_modules=trusted_modules)

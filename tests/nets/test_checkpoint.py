@@ -184,5 +184,8 @@ def test_sha256_identifies_the_directory(tmp_path):
     path = save_model(tmp_path / "ckpt", _perturbed(cfg), cfg)
     digest = checkpoint_sha256(path)
     assert len(digest) == 64 and digest == checkpoint_sha256(path)
+    load_model(path, trusted_modules=TRUSTED, expected_sha256=digest.upper())
     (path / MANIFEST).write_text((path / MANIFEST).read_text() + " ")
     assert checkpoint_sha256(path) != digest
+    with pytest.raises(CheckpointError, match="differs from the expected"):
+        load_model(path, trusted_modules=TRUSTED, expected_sha256=digest)
