@@ -173,7 +173,7 @@ def iter_frames(source: str | Path) -> Iterator[tuple[int, np.ndarray]]:
             yield k, img
         return
     if not src.is_file():
-        raise op.CaptureError(f"{src}: missing video or frame folder")
+        raise op.CaptureError(f"{src}: missing video or frame folder (pass frames= for a folder of images)")
     cap = cv2.VideoCapture(str(src))
     if not cap.isOpened():
         raise op.CaptureError(f"{src}: cv2.VideoCapture cannot open the video")
