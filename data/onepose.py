@@ -342,7 +342,8 @@ def read_sequence(
     color/, intrin_ba/ and poses_ba/ must hold the same frames. Optional color_full/, intrin/, reproj_box/ and
     the requested ``extras`` folders must hold every frame (they may hold more, e.g. all video frames).
     Images get a header check (a full decode with ``decode_images``). An ``intrin/`` that is the same folder
-    as ``intrin_ba/`` (the reference's symlink for un-refined captures) is not taken as full-image K.
+    as ``intrin_ba/`` or an identical copy of it (the reference's symlink for un-refined captures) is not taken
+    as full-image K; ``intrinsics.txt`` is used then, when present.
     ``accept_3x4_poses``: also read [R|t] pose files (LINEMOD's, kept as is by the reference's converter).
     """
     seq = Path(seq_dir)
@@ -373,7 +374,9 @@ def read_sequence(
         f = _stems(d, (".txt",))
         _check_same_frames(names, d, f, exact=False)
         K_full = np.stack([check_intrinsics(_load_matrix(f[n], (3, 3), "intrinsics"), f[n]) for n in names])
-    elif (seq / INTRINSICS_TXT).is_file():
+        if np.array_equal(K_full, K_crop):
+            K_full = None  # a copy of intrin_ba/ (the reference's symlink, materialised): not full-frame K
+    if K_full is None and (seq / INTRINSICS_TXT).is_file():
         K_full = np.broadcast_to(read_intrinsics_txt(seq / INTRINSICS_TXT), (len(names), 3, 3)).copy()
 
     full_paths = None

@@ -1,6 +1,7 @@
 """OnePose layout: exact round trips, natural sort, and each validation error naming its file."""
 
 import os
+import shutil
 from pathlib import Path
 
 import cv2
@@ -92,6 +93,12 @@ def test_intrinsics_txt_round_trip_and_fallback(tmp_path):
     os.symlink("intrin_ba", tmp_path / "intrin")
     s = op.read_sequence(tmp_path)
     assert s.K_full.shape == (2, 3, 3) and np.array_equal(s.K_full[1], K)
+    # the same when the symlink was materialised as a copy
+    os.unlink(tmp_path / "intrin")
+    shutil.copytree(tmp_path / "intrin_ba", tmp_path / "intrin")
+    assert np.array_equal(op.read_sequence(tmp_path).K_full[0], K)
+    (tmp_path / "intrinsics.txt").unlink()
+    assert op.read_sequence(tmp_path).K_full is None
 
 
 def _expect(seq, match_file, match_msg, **kw):
