@@ -281,8 +281,10 @@ def apply_degradation(image: np.ndarray, deg: Degradation, rng: np.random.Genera
         dx, dy = np.cos(deg.motion_angle) * length / 2, np.sin(deg.motion_angle) * length / 2
         cv2.line(kernel, (int(round(c - dx)), int(round(c - dy))), (int(round(c + dx)), int(round(c + dy))), 1.0, 1)
         x = cv2.filter2D(x, -1, kernel / kernel.sum())
-    x = np.clip(x * deg.gain, 0, 1) ** deg.gamma
-    x = x * 255.0
+    x = np.clip(x * np.float32(deg.gain), 0, 1)
+    if deg.gamma != 1.0:
+        x = x ** np.float32(deg.gamma)
+    x *= 255.0
     if deg.noise_sigma > 0:
-        x = x + rng.normal(0, deg.noise_sigma, x.shape).astype(np.float32)
+        x += rng.standard_normal(x.shape, dtype=np.float32) * np.float32(deg.noise_sigma)
     return np.clip(np.rint(x), 0, 255).astype(np.uint8)
