@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import io
 import os
 import re
 import tempfile
@@ -154,8 +155,6 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
 
 def _atomic_savetxt(path: Path, array: np.ndarray) -> None:
     # np.savetxt's default "%.18e" round-trips float64 exactly
-    import io
-
     buf = io.StringIO()
     np.savetxt(buf, np.asarray(array, dtype=np.float64))
     atomic_write_bytes(path, buf.getvalue().encode())
@@ -191,20 +190,23 @@ def write_box(obj_dir: str | Path, corners: np.ndarray) -> Path:
     return path
 
 
+def _extra_array(value: np.ndarray, where: str) -> np.ndarray:
+    value = np.asarray(value)
+    if value.dtype == np.bool_:
+        value = value.astype(np.uint8) * 255
+    return _check_image_array(value, where) if value.dtype in (np.uint8, np.uint16) else value
+
+
 def write_extra(path: Path, value: np.ndarray) -> Path:
     """Write one extra per-frame array: uint8/uint16 -> PNG, bool -> PNG 0/255, other dtypes -> exact .npy.
 
     ``path`` is given without suffix; returns the written path.
     """
-    value = np.asarray(value)
-    if value.dtype == np.bool_:
-        value = value.astype(np.uint8) * 255
+    value = _extra_array(value, str(path))
     if value.dtype in (np.uint8, np.uint16):
         out = path.with_name(path.name + ".png")
-        _atomic_png(out, _check_image_array(value, str(out)))
+        _atomic_png(out, value)
     else:
-        import io
-
         out = path.with_name(path.name + ".npy")
         buf = io.BytesIO()
         np.save(buf, value, allow_pickle=False)
@@ -226,6 +228,9 @@ def write_frame(
 ) -> None:
     """Write one frame of a sequence; every file atomically, all inputs validated before anything is written.
 
+    color/<i>.png is written last, so a frame whose image exists is complete (an interrupted write leaves
+    extra frames in the other folders, which ``read_sequence`` reports by name).
+
     image_crop: [h, w(, 3)] uint8/uint16 (3 channels in OpenCV BGR order) -> color/<i>.png;
     K_crop [3, 3] -> intrin_ba/<i>.txt; T_cam_obj [4, 4] object -> camera (m) -> poses_ba/<i>.txt;
     image_full -> color_full/<i>.png; K_full [3, 3] -> intrin/<i>.txt; reproj_box [8, 2] full-image
@@ -245,11 +250,11 @@ def write_frame(
         if reproj_box.shape != (8, 2):
             raise ValueError(f"reproj_box must be [8, 2], got {reproj_box.shape}")
     reserved = {COLOR, INTRIN_CROP, POSES, COLOR_FULL, INTRIN_FULL, REPROJ_BOX}
-    for folder in extras or {}:
+    for folder, value in (extras or {}).items():
         if folder in reserved or not re.fullmatch(r"[A-Za-z0-9_\-]+", folder):
             raise ValueError(f"extra folder name {folder!r} is reserved or not a plain folder name")
+        _extra_array(value, f"extras[{folder!r}]")
 
-    _atomic_png(seq / COLOR / f"{name}.png", image_crop)
     _atomic_savetxt(seq / INTRIN_CROP / f"{name}.txt", K_crop)
     _atomic_savetxt(seq / POSES / f"{name}.txt", T_cam_obj)
     if image_full is not None:
@@ -260,6 +265,7 @@ def write_frame(
         _atomic_savetxt(seq / REPROJ_BOX / f"{name}.txt", reproj_box)
     for folder, value in (extras or {}).items():
         write_extra(seq / folder / name, value)
+    _atomic_png(seq / COLOR / f"{name}.png", image_crop)
 
 
 # -------------------------------------------------------------------------------------------------- reading

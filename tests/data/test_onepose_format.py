@@ -195,6 +195,9 @@ def test_writer_validates_before_writing(tmp_path):
         op.write_frame(tmp_path, 0, np.zeros((8, 8), np.float32), np.eye(3), np.eye(4))
     with pytest.raises(ValueError, match="reserved"):
         op.write_frame(tmp_path, 0, np.zeros((8, 8), np.uint8), np.eye(3), np.eye(4), extras={"color": bad})
+    with pytest.raises(ValueError, match=r"extras\['mask'\] must be \[H, W\]"):
+        op.write_frame(tmp_path, 0, np.zeros((8, 8), np.uint8), np.eye(3), np.eye(4),
+                       extras={"depth": np.zeros((8, 8), np.uint16), "mask": np.zeros((8, 8, 5), np.uint8)})
     with pytest.raises(ValueError, match="plain file stem"):
         op.write_frame(tmp_path, "../x", np.zeros((8, 8), np.uint8), np.eye(3), np.eye(4))
     assert list(Path(tmp_path).rglob("*.*")) == []
