@@ -16,6 +16,7 @@ import io
 import os
 import re
 import tempfile
+import warnings
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -342,6 +343,7 @@ def read_sequence(
     decode_images: bool = False,
     rigid_tol: float = RIGID_TOL,
     accept_3x4_poses: bool = False,
+    strict_optional: bool = True,
 ) -> Sequence:
     """Read and validate a sequence folder; raises CaptureError naming the file and the problem.
 
@@ -351,6 +353,7 @@ def read_sequence(
     as ``intrin_ba/`` or an identical copy of it (the reference's symlink for un-refined captures) is not taken
     as full-image K; ``intrinsics.txt`` is used then, when present.
     ``accept_3x4_poses``: also read [R|t] pose files (LINEMOD's, kept as is by the reference's converter).
+    ``strict_optional=False``: an optional folder that lacks frames is ignored with a warning, not an error.
     """
     seq = Path(seq_dir)
     color = seq / COLOR
@@ -374,32 +377,34 @@ def read_sequence(
     T = np.stack([check_pose(_load_pose(p, accept_3x4_poses), p, rigid_tol)
                   for p in (found[POSES][n] for n in names)])
 
+    def optional(folder: str, exts: tuple[str, ...]) -> list[Path] | None:
+        d = seq / folder
+        if not d.is_dir() or (folder == INTRIN_FULL and os.path.samefile(d, seq / INTRIN_CROP)):
+            return None
+        f = _stems(d, exts)
+        try:
+            _check_same_frames(names, d, f, exact=False)
+        except CaptureError as e:
+            if strict_optional:
+                raise
+            warnings.warn(f"{e}; ignoring {folder}/", stacklevel=3)
+            return None
+        return [f[n] for n in names]
+
     K_full = None
-    d = seq / INTRIN_FULL
-    if d.is_dir() and not os.path.samefile(d, seq / INTRIN_CROP):
-        f = _stems(d, (".txt",))
-        _check_same_frames(names, d, f, exact=False)
-        K_full = np.stack([check_intrinsics(_load_matrix(f[n], (3, 3), "intrinsics"), f[n]) for n in names])
+    if (files := optional(INTRIN_FULL, (".txt",))) is not None:
+        K_full = np.stack([check_intrinsics(_load_matrix(p, (3, 3), "intrinsics"), p) for p in files])
         if np.array_equal(K_full, K_crop):
             K_full = None  # a copy of intrin_ba/ (the reference's symlink, materialised): not full-frame K
     if K_full is None and (seq / INTRINSICS_TXT).is_file():
         K_full = np.broadcast_to(read_intrinsics_txt(seq / INTRINSICS_TXT), (len(names), 3, 3)).copy()
-
-    full_paths = None
-    d = seq / COLOR_FULL
-    if d.is_dir():
-        f = _stems(d, IMAGE_EXTS)
-        _check_same_frames(names, d, f, exact=False)
-        for n in names:
-            check_image_file(f[n], decode_images)
-        full_paths = tuple(f[n] for n in names)
-
+    if (full_paths := optional(COLOR_FULL, IMAGE_EXTS)) is not None:
+        for p in full_paths:
+            check_image_file(p, decode_images)
+        full_paths = tuple(full_paths)
     reproj = None
-    d = seq / REPROJ_BOX
-    if d.is_dir():
-        f = _stems(d, (".txt",))
-        _check_same_frames(names, d, f, exact=False)
-        reproj = np.stack([_load_matrix(f[n], (8, 2), "reprojected box") for n in names])
+    if (files := optional(REPROJ_BOX, (".txt",))) is not None:
+        reproj = np.stack([_load_matrix(p, (8, 2), "reprojected box") for p in files])
 
     extra_paths = {}
     for folder in extras:

@@ -140,6 +140,8 @@ def test_optional_folder_missing_frame(seq):
     (seq / "reproj_box").mkdir()
     np.savetxt(seq / "reproj_box" / "0.txt", np.zeros((8, 2)))
     _expect(seq, seq / "reproj_box", "missing frames ['1', '2']")
+    with pytest.warns(UserWarning, match=r"missing frames \['1', '2'\]; ignoring reproj_box/"):
+        assert op.read_sequence(seq, strict_optional=False).reproj_box is None
 
 
 def test_intrinsics_errors_named(seq):
