@@ -159,3 +159,26 @@ def test_bad_inputs_are_named(renderer):
         ObjectSpec("big", "box", 0.5)
     with pytest.raises(ValueError, match="unknown shape"):
         ObjectSpec("x", "teapot", 0.1)
+
+
+def test_mask_excludes_occluder_and_depth_is_the_nearest_surface(renderer):
+    from onepose_jax.data.render import Material, Mesh
+
+    model = build_object(SPECS[0])
+    items = [Drawable(m, mat, T, 1) for m, mat, T in model.parts]
+    T = _poses(1, 5, 0.5 * np.linalg.norm(model.extent))[0]
+    alone = renderer.render(items, K, T, (W, H), Lighting())
+    # a thin quad halfway between the camera and the object, facing the camera, labelled 3
+    centre_cam = T[:3, 3]  # the object origin in the camera frame
+    quad = Mesh(np.array([[-0.01, -0.2, 0], [0.01, -0.2, 0], [0.01, 0.2, 0], [-0.01, 0.2, 0]]),
+                np.tile([0.0, 0.0, -1.0], (4, 1)), np.zeros((4, 2)), np.array([[0, 1, 2], [0, 2, 3]]))
+    T_cam_quad = np.eye(4)
+    T_cam_quad[:3, 3] = 0.5 * centre_cam
+    T_world_quad = np.linalg.inv(T) @ T_cam_quad
+    both = renderer.render(items + [Drawable(quad, Material(), T_world_quad, 3)], K, T, (W, H), Lighting())
+    hidden = alone.label == 1
+    occ = both.label == 3
+    assert (occ & hidden).sum() > 20  # the quad really covers part of the object
+    np.testing.assert_array_equal(both.label == 1, hidden & ~occ)
+    np.testing.assert_allclose(both.depth[occ], 0.5 * centre_cam[2], rtol=1e-5)
+    np.testing.assert_array_equal(both.depth[both.label == 1], alone.depth[both.label == 1])
