@@ -32,7 +32,7 @@ _CV2_DIST = {
 SOURCE_NAMES = "source_names.txt"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class BoxPose:
     """An object box in model coordinates: centre [3], extents [3] (full side lengths), R_world_obj [3, 3]."""
 

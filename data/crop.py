@@ -131,7 +131,7 @@ def crop_image(
     )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class BoxCrop:
     """The reference's two-stage crop of one integer box: cut (scale 1) then resize to a square.
 

@@ -27,7 +27,7 @@ LINEMOD_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0
 SYMMETRIC_PREFIXES = ("0810", "0811")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class LinemodObject:
     """A converted LINEMOD object: box corners [8, 3] (m), model vertices [V, 3] (m), diameter (m),
     whether ADD-S applies, and its sequence folders in natural order (reference: first maps, last is tested)."""

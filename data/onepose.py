@@ -313,7 +313,7 @@ def _check_same_frames(names: list[str], folder: Path, found: dict[str, Path], e
         raise CaptureError(f"{folder}: frame set differs from {COLOR}/: {'; '.join(parts)}")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Sequence:
     """One sequence of the OnePose layout, frames in natural order.
 
@@ -445,7 +445,7 @@ def read_box(obj_dir: str | Path) -> np.ndarray:
     return check_box_corners(c, path)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ObjectCapture:
     """One object folder: box corners [8, 3] (object frame, m) and its sequence folders in natural order
     (those holding a ``color/`` folder; by convention the first maps, the last is the test sequence)."""
