@@ -146,3 +146,37 @@ def test_cli_renders_and_reader_accepts(tmp_path, capsys):
         assert all(len(op.read_sequence(p, extras=("depth", "mask"))) == 2 for p in obj.sequence_dirs)
     assert render_cli(["--out", str(out), "--objects", "teapot"]) == 2
     assert "no object 'teapot'" in capsys.readouterr().out
+
+
+def test_reference_crop_is_black_outside_the_box_band(tmp_path, renderer):
+    from onepose_jax.data.crop import crop_from_corners
+
+    # a flat wide box: its 2D box is wider than tall, so the reference crop has black bands
+    spec = ObjectSpec("book", "box", 0.2, "photo:camera", aspect=(1.0, 0.75, 0.2))
+    render_capture(spec, tmp_path / "book", seed=1, config=TINY, renderer=renderer)
+    seq = op.read_sequence(tmp_path / "book" / "book-1")
+    banded = 0
+    for k in range(len(seq)):
+        bc = crop_from_corners(seq.reproj_box[k], TINY.crop_size)
+        crop = cv2.imread(str(seq.image_paths[k]), cv2.IMREAD_UNCHANGED)
+        x0, y0, x1, y1 = bc.box
+        top, bottom = bc.corners_to_crop(np.array([[x0, y0], [x1, y1]], float))[:, 1]
+        rows = np.arange(TINY.crop_size)
+        outside = (rows < np.floor(top) - 1) | (rows > np.ceil(bottom) + 1)
+        assert (crop[outside] == 0).all()
+        assert crop[~outside].any()
+        banded += int(outside.sum() >= 4)
+    assert banded >= 1
+
+
+def test_look_at_centres_the_target():
+    from onepose_jax.data.scenes import look_at
+    from onepose_jax.data.synth import full_intrinsics, project
+
+    K = full_intrinsics(TINY)
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        target = rng.normal(0, 0.05, 3)
+        T = look_at(rng.normal(0, 0.5, 3) + [0, 0, 0.6], target, roll=rng.uniform(-1, 1))
+        np.testing.assert_allclose(project(K, T, target[None])[0], K[:2, 2], atol=1e-9)
+        np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
