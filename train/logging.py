@@ -1,8 +1,10 @@
 """Run logging: metrics.jsonl (one line per log step), optional TensorBoard, a tqdm bar.
 
 Only process 0 writes. Each JSONL line: {"step", "time" (s since the run started in this
-process), "samples_per_s", "lr", "grad_norm", "loss", <loss terms>...}; validation lines carry
-{"step", "time", "val/<name>": ...}. On resume the lines past the restored step (written by the
+process), "samples_per_s" (since the previous log line, first update excluded; null when the
+window held only the first update), "lr", "grad_norm", "loss", <loss terms>...}; validation
+lines carry {"step", "time", "val/<name>": ...}; one line {"step", "time", "first_step_s"} per
+process start gives the compile + first-update time. On resume the lines past the restored step (written by the
 killed run after its last checkpoint) are dropped, so the file reads as one uninterrupted run.
 """
 
@@ -100,13 +102,14 @@ class RunLogger:
         """One training line for update `step` (metrics: loss, terms, lr, grad_norm)."""
         if not self.enabled:
             return
-        rec = {"step": step, "time": round(time.perf_counter() - self.t0, 4), "samples_per_s": samples_per_s}
+        rec = {"step": step, "time": round(time.perf_counter() - self.t0, 4), "samples_per_s": _finite(samples_per_s)}
         rec.update({k: _finite(float(v)) for k, v in metrics.items()})
         self._write(rec)
         if self._tb is not None:
             for k, v in metrics.items():
                 self._tb.add_scalar(f"train/{k}", float(v), step)
-            self._tb.add_scalar("train/samples_per_s", samples_per_s, step)
+            if math.isfinite(samples_per_s):
+                self._tb.add_scalar("train/samples_per_s", samples_per_s, step)
         if self._bar is not None:
             self._bar.set_postfix(loss=f"{float(metrics['loss']):.4g}", sps=f"{samples_per_s:.1f}", refresh=False)
 
@@ -120,6 +123,14 @@ class RunLogger:
         if self._tb is not None:
             for k, v in metrics.items():
                 self._tb.add_scalar(f"val/{k}", float(v), step)
+
+    def log_event(self, step: int, values: dict[str, float]) -> None:
+        """A line of other figures at `step` (e.g. first_step_s: compile + first update, seconds)."""
+        if not self.enabled:
+            return
+        rec = {"step": step, "time": round(time.perf_counter() - self.t0, 4)}
+        rec.update({k: _finite(float(v)) for k, v in values.items()})
+        self._write(rec)
 
     def advance(self, n: int = 1) -> None:
         """Move the progress bar by n steps."""

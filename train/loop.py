@@ -236,10 +236,17 @@ def train(
             batch = parallel.put_batch(host, bsh, global_batch=cfg.batch_size, batch_axis=1)
             params, rest, opt_state, metrics = step_fn(params, rest, opt_state, batch, key, jnp.int32(s))
             done, steps_since = s + 1, steps_since + 1
+            if s == start:
+                # the first call compiles: report it apart and keep it out of the throughput
+                jax.block_until_ready(metrics)
+                now = time.perf_counter()
+                logger.log_event(done, {"first_step_s": now - t_last})
+                t_last, steps_since = now, 0
             if done % cfg.log_every == 0 or done == total:
                 last = {k: float(v) for k, v in jax.device_get(metrics).items()}
                 now = time.perf_counter()
-                logger.log_train(done, last, samples_per_s=samples_per_step * steps_since / max(now - t_last, 1e-9))
+                sps = samples_per_step * steps_since / (now - t_last) if steps_since else float("nan")
+                logger.log_train(done, last, samples_per_s=sps)
                 t_last, steps_since = now, 0
             val = None
             if task.validate is not None and cfg.val_every and (done % cfg.val_every == 0 or done == total):

@@ -85,6 +85,8 @@ def test_run_writes_metrics_validation_config_and_checkpoints(tmp_path):
     assert [r["step"] for r in val_lines] == list(range(5, 41, 5))
     assert set(train_lines[0]) == {"step", "time", "samples_per_s", "loss", "mse", "lr", "grad_norm"}
     assert all(r["samples_per_s"] > 0 for r in train_lines)
+    (first,) = [r for r in lines if "first_step_s" in r]
+    assert first["step"] == 1 and first["first_step_s"] > 0
     assert train_lines[0]["lr"] == pytest.approx(0.2) and train_lines[-1]["lr"] == pytest.approx(0.1)
     assert val_lines[-1]["val/val_mse"] < 0.2 * val_lines[0]["val/val_mse"], val_lines
 

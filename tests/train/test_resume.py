@@ -96,6 +96,8 @@ def _train_lines(path):
     out = []
     for line in Path(path).read_text().splitlines():
         rec = json.loads(line)
+        if "first_step_s" in rec:  # timing of each process start
+            continue
         rec.pop("time")
         rec.pop("samples_per_s", None)
         out.append(rec)
