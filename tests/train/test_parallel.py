@@ -96,6 +96,7 @@ def _script(workdir: str) -> dict:
     return out
 
 
+@pytest.mark.slow
 def test_four_devices_match_one(tmp_path):
     env = {
         **os.environ,

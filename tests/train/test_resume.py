@@ -104,6 +104,7 @@ def _train_lines(path):
     return out
 
 
+@pytest.mark.slow
 def test_sigkill_then_resume_is_bit_exact(tmp_path):
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     ref, killed = tmp_path / "ref", tmp_path / "killed"
