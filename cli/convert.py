@@ -90,6 +90,7 @@ def convert(args: argparse.Namespace) -> str:
         "source_format": ckpt.format, "source_container": ckpt.container, "model_kind": kind, "preset": preset,
         "temp_bug_fix": config.temp_bug_fix,
         "reference": MODEL_KINDS[kind][3], "n_tensors": report.n_tensors, "n_values": report.n_values,
+        "n_params": report.n_params,
         "dropped_keys": list(report.dropped),
         "command": shlex.join(["onepose", "convert", *getattr(args, "argv", [])]),
     }
@@ -102,7 +103,8 @@ def convert(args: argparse.Namespace) -> str:
         f"read    {args.input} ({ckpt.format} format, {ckpt.container}{extra}): {len(ckpt.state_dict)} tensors",
         f"model   {kind} -> {cls.__name__} with preset {preset} ({MODEL_KINDS[kind][3]})"
         + (" [detected from the keys]" if args.model == "auto" else ""),
-        f"loaded  {report.n_tensors} tensors, {report.n_values:,} values; "
+        f"loaded  {report.n_tensors} tensors, {report.n_params:,} parameters + "
+        f"{report.n_values - report.n_params:,} BatchNorm statistics; "
         f"dropped {len(report.dropped)} BatchNorm num_batches_tracked",
         f"wrote   {out}",
     ])

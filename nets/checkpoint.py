@@ -27,6 +27,8 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
@@ -252,7 +254,8 @@ def load_model(path: str | Path, *, trusted_modules: tuple[str, ...] = TRUSTED_M
                expected_sha256: str | None = None) -> tuple[nnx.Module, Any]:
     """Rebuild the model saved by `save_model` from its config and load its arrays: returns (model, config).
 
-    `seed` only seeds the throw-away init (every Param/BatchStat is replaced). With `expected_sha256` (shipped
+    `seed` only seeds the init of variables that are neither Param nor BatchStat, if the model has any (every
+    Param/BatchStat is replaced by the stored array). With `expected_sha256` (shipped
     weights) the directory's `checkpoint_sha256` must match. Raises `CheckpointError` for a missing, malformed
     or altered directory and when the stored arrays do not match the model its config builds (every missing,
     unexpected and mis-shaped array is named).
@@ -265,7 +268,7 @@ def load_model(path: str | Path, *, trusted_modules: tuple[str, ...] = TRUSTED_M
         raise CheckpointError(f"{path}: holds a bare parameter tree (save_params); use load_params")
     config = decode_config(manifest["config"], trusted_modules=trusted_modules)
     cls = _import_trusted(manifest["model"], trusted_modules)
-    model = cls(config, rngs=nnx.Rngs(seed))
+    model = _shell(cls, config, seed)
     stored = _read_params(path)
     flat = nnx.to_flat_state(nnx.state(model, (nnx.Param, nnx.BatchStat)))
     expected = {tuple(map(str, p)): v for p, v in flat}
@@ -279,8 +282,21 @@ def load_model(path: str | Path, *, trusted_modules: tuple[str, ...] = TRUSTED_M
                  f"wrong shape/dtype {wrong}" if wrong else ""]
         raise CheckpointError(f"{path}: arrays do not match the config's {cls.__qualname__}: "
                               + "; ".join(p for p in parts if p))
-    nnx.update(model, nnx.from_flat_state([(p, v.replace(stored[tuple(map(str, p))])) for p, v in flat]))
+    nnx.update(model, nnx.from_flat_state([(p, v.replace(jnp.asarray(stored[tuple(map(str, p))])))
+                                           for p, v in flat]))
     return model, config
+
+
+def _shell(cls: type, config: Any, seed: int) -> nnx.Module:
+    """The model with the right structure, to be filled with stored arrays.
+
+    When all its state is Param/BatchStat (our networks), an `nnx.eval_shape` build suffices and skips the
+    random init (about 30 s for the full-size matcher on a loaded 2-core CPU); otherwise it is built for real
+    so that the other variables (tables, RNG state) have values.
+    """
+    abstract = nnx.eval_shape(lambda: cls(config, rngs=nnx.Rngs(seed)))
+    others = nnx.state(abstract, nnx.Not(nnx.Any(nnx.Param, nnx.BatchStat)))
+    return abstract if not jax.tree.leaves(others) else cls(config, rngs=nnx.Rngs(seed))
 
 
 def checkpoint_sha256(path: str | Path) -> str:

@@ -20,6 +20,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import ml_dtypes
 import numpy as np
 from flax import nnx
@@ -66,14 +68,17 @@ class _Slot:
     torch_shape: tuple[int, ...]
     perm: tuple[int, ...] | None
     dtype: np.dtype
+    learnable: bool
 
 
 @dataclass(frozen=True)
 class LoadReport:
-    """What a load did: tensors and values loaded, torch keys dropped by the rule (num_batches_tracked)."""
+    """What a load did: tensors and values loaded (`n_params` of them learnable, i.e. not BatchNorm
+    statistics: the reference's parameter count), torch keys dropped by the rule (num_batches_tracked)."""
 
     n_tensors: int
     n_values: int
+    n_params: int
     dropped: tuple[str, ...]
 
 
@@ -99,7 +104,7 @@ def torch_layout(model: nnx.Module) -> dict[str, _Slot]:
         perm = _kernel_perm(len(shape)) if leaf == "kernel" else None
         torch_shape = shape if perm is None else tuple(shape[perm.index(i)] for i in range(len(shape)))
         key = ".".join([*map(str, path[:-1]), names[leaf]])
-        layout[key] = _Slot(tuple(path), torch_shape, perm, dtype)
+        layout[key] = _Slot(tuple(path), torch_shape, perm, dtype, not isinstance(var, nnx.BatchStat))
     return layout
 
 
@@ -148,14 +153,18 @@ def convert_state_dict(model: nnx.Module, state_dict: Mapping[str, Any], *,
         value = arrays[key] if slot.perm is None else np.transpose(arrays[key], slot.perm)
         flat.append((path, var.replace(np.ascontiguousarray(value, dtype=slot.dtype))))
     n_values = sum(int(np.prod(s.torch_shape)) for s in layout.values())
-    return nnx.from_flat_state(flat), LoadReport(len(layout), n_values, dropped)
+    n_params = sum(int(np.prod(s.torch_shape)) for s in layout.values() if s.learnable)
+    return nnx.from_flat_state(flat), LoadReport(len(layout), n_values, n_params, dropped)
 
 
 def load_state_dict(model: nnx.Module, state_dict: Mapping[str, Any], *,
                     strip: str | None = "matcher.") -> LoadReport:
-    """Load a torch state_dict into `model` in place (all or nothing; see `convert_state_dict`)."""
+    """Load a torch state_dict into `model` in place as jax arrays (all or nothing; see `convert_state_dict`).
+
+    `model` may be an `nnx.eval_shape` model: its Param/BatchStat leaves then become real arrays, with no init.
+    """
     new_state, report = convert_state_dict(model, state_dict, strip=strip)
-    nnx.update(model, new_state)
+    nnx.update(model, jax.tree.map(jnp.asarray, new_state))
     return report
 
 

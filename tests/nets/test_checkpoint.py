@@ -4,6 +4,7 @@ import json
 from dataclasses import dataclass
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
@@ -49,6 +50,18 @@ class Net(nnx.Module):
         self.bn = nnx.BatchNorm(w, rngs=rngs)
         self.layers = nnx.List([nnx.Linear(w, w, rngs=rngs) if i % 2 == 0 else _Gap() for i in range(config.depth)])
 
+    def __call__(self, x):
+        """x [B, H, W, 1] -> [B, H, W, width]."""
+        return self.layers[0](self.bn(self.conv(x), use_running_average=True))
+
+
+class NetWithTable(Net):
+    """Also holds a non-persistent table (neither Param nor BatchStat) that the config rebuilds."""
+
+    def __init__(self, config: NetConfig, *, rngs: nnx.Rngs):
+        super().__init__(config, rngs=rngs)
+        self.table = nnx.Variable(jnp.arange(config.inner.width, dtype=jnp.float32) * 0.5)
+
 
 class _Gap(nnx.Module):
     pass
@@ -91,6 +104,17 @@ def test_save_load_model_round_trip(tmp_path):
     for k in want:
         assert got[k].dtype == want[k].dtype and np.array_equal(got[k], want[k]), k
     assert read_manifest(out)["metadata"] == {"source": "unit test", "step": 12}
+    x = jnp.asarray(np.random.default_rng(0).standard_normal((1, 5, 4, 1)), jnp.float32)
+    np.testing.assert_array_equal(np.asarray(loaded(x)), np.asarray(model(x)))
+
+
+def test_non_persistent_variables_are_rebuilt(tmp_path):
+    cfg = NetConfig()
+    model = NetWithTable(cfg, rngs=nnx.Rngs(0))
+    save_model(tmp_path / "ckpt", model, cfg)
+    loaded, _ = load_model(tmp_path / "ckpt", trusted_modules=TRUSTED)
+    np.testing.assert_array_equal(np.asarray(loaded.table[...]), np.arange(4) * 0.5)
+    np.testing.assert_array_equal(np.asarray(loaded.conv.kernel[...]), np.asarray(model.conv.kernel[...]))
 
 
 def test_existing_directory_needs_overwrite(tmp_path):

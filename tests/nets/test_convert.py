@@ -197,3 +197,111 @@ def test_backbone_fixture_forward(parity_dir):
         fp64_dev = json.loads(str(fx["meta"]))["arrays"][name]["fp64_dev"]
         tol = max(1e-5 * np.abs(want).max(), 10 * fp64_dev)
         assert np.abs(np.asarray(got) - want).max() <= tol, name
+
+
+# ------------------------------------------------------------------------------------------ real networks
+
+
+@pytest.mark.parametrize("ref_name", sorted(KINDS))
+def test_full_size_layouts_convert(parity_dir, ref_name):
+    # The released checkpoints' layout fits the reference-size presets exactly (abstract models: no init).
+    from onepose_jax.nets.convert import model_class_and_preset
+
+    ref = default_layouts(parity_dir)[ref_name]
+    cls, preset = model_class_and_preset(KINDS[ref_name])
+    model = abstract_model(cls, preset)
+    layout = {k: s.torch_shape for k, s in torch_layout(model).items()}
+    assert layout == {k: tuple(s) for k, s in ref["keys"].items() if not k.endswith("num_batches_tracked")}
+    sd = {"matcher." + k: np.zeros(s, np.int64 if k in ref["non_float32"] else np.float32)
+          for k, s in ref["keys"].items()}
+    state, report = convert_state_dict(model, sd)
+    assert report.n_tensors + len(report.dropped) == ref["n_keys"] and report.n_params == ref["n_params"]
+    n_stats = sum(s[0] for k, s in ref["keys"].items() if k.endswith(("running_mean", "running_var")))
+    assert report.n_values == ref["n_params"] + n_stats
+    assert len(jax.tree.leaves(state)) == report.n_tensors
+    # one shape off is reported with both shapes and nothing else
+    first = next(k for k in ref["keys"] if k.endswith("q_proj.weight"))
+    sd["matcher." + first] = np.zeros((*ref["keys"][first], 1), np.float32)
+    with pytest.raises(ConversionError) as info:
+        convert_state_dict(model, sd)
+    assert list(info.value.mismatched) == [first] and not info.value.missing and not info.value.unexpected
+
+
+def _close(fx, name, got, transform=None):
+    want = fx[name] if transform is None else transform(fx[name])
+    got = np.asarray(got)
+    assert got.shape == want.shape, (name, got.shape, want.shape)
+    dev = json.loads(str(fx["meta"]))["arrays"][name].get("fp64_dev", 0.0)
+    tol = max(1e-5 * float(np.abs(want).max()), 10 * (dev if isinstance(dev, float | int) else 0.0))
+    err = float(np.abs(got.astype(np.float64) - want).max())
+    assert err <= tol, f"{name}: max|diff| {err:.3g} > {tol:.3g}"
+
+
+def _nhwc(x):
+    return np.transpose(x, (0, 2, 3, 1))
+
+
+def _fixture_model(parity_dir, name):
+    from onepose_jax.nets import configs
+
+    z = np.load(parity_dir / f"{name}_weights.npz")
+    cfg = json.loads(str(z["meta"]))["config"]
+    if name == "onepose_small":
+        from onepose_jax.nets.matcher import OnePosePlusMatcher
+
+        model = OnePosePlusMatcher(configs.matcher_config_from_reference(cfg), rngs=nnx.Rngs(0))
+    else:
+        from onepose_jax.nets.loftr import LoFTR
+
+        model = LoFTR(configs.loftr_config_from_reference(cfg), rngs=nnx.Rngs(0))
+    sd = {"matcher." + k[3:]: z[k] for k in z.files if k.startswith("sd/")}
+    assert detect_model_kind(sd) == {"loftr_small": "loftr_outdoor", "sfmloftr_small": "loftr_sfm",
+                                     "onepose_small": "matcher"}[name]
+    load_state_dict(model, sd)
+    return model
+
+
+@pytest.mark.parametrize("name", ["loftr_small", "sfmloftr_small"])
+def test_loftr_fixture_stages(parity_dir, name):
+    # Converted reduced-size weights reproduce the reference's coarse and fine transformers (and LoFTR's
+    # fine_preprocess projections): every Linear / LayerNorm key of the two stacks is on this path.
+    from onepose_jax.nets.loftr import BackboneFeatures
+
+    model = _fixture_model(parity_dir, name)
+    bb = np.load(parity_dir / f"{name}_backbone.npz")
+    co = np.load(parity_dir / f"{name}_coarse.npz")
+    c, f = _nhwc(bb["backbone#0.0"]), _nhwc(bb["backbone#0.1"])
+    feats = BackboneFeatures(c[:1], c[1:], f[:1], f[1:])
+    stage = nnx.jit(lambda m, x: m.coarse(x))(model, feats)
+    _close(co, "loftr_coarse#0.0", stage[0])
+    _close(co, "loftr_coarse#0.1", stage[1])
+    run = "thr0.2" if name == "loftr_small" else "refine"
+    fine = np.load(parity_dir / (f"{name}_match.npz" if name == "loftr_small" else f"{name}_refine.npz"))
+    win0, win1 = fine[f"{run}/fine_preprocess#0.0"], fine[f"{run}/fine_preprocess#0.1"]
+    if name == "loftr_small":
+        ids0, ids1 = fine[f"{run}/data/i_ids"][None], fine[f"{run}/data/j_ids"][None]
+        w0, w1 = model.fine_preprocess(f[:1], f[1:], ids0, ids1, c.shape[2], c.shape[2],
+                                       co["loftr_coarse#0.0"], co["loftr_coarse#0.1"])
+        _close(fine, f"{run}/fine_preprocess#0.0", w0[0])
+        _close(fine, f"{run}/fine_preprocess#0.1", w1[0])
+    out0, out1 = model.loftr_fine(jnp.asarray(win0), jnp.asarray(win1))
+    _close(fine, f"{run}/loftr_fine#0.0", out0)
+    _close(fine, f"{run}/loftr_fine#0.1", out1)
+
+
+def test_matcher_fixture_stages(parity_dir):
+    model = _fixture_model(parity_dir, "onepose_small")
+    bb = np.load(parity_dir / "onepose_small_backbone.npz")
+    co = np.load(parity_dir / "onepose_small_coarse.npz")
+    mt = np.load(parity_dir / "onepose_small_match.npz")
+    enc = model.kpt_3d_pos_encoding(jnp.asarray(co["aux/kpts3d_normalized"]))
+    _close(co, "kpt_3d_pos_encoding.encoder.9#0.0", enc)
+    desc3d = np.transpose(co["kpt_3d_pos_encoding#0.0"], (0, 2, 1))  # descriptors + xyz encoding, [B, N, Cc]
+    stage = nnx.jit(lambda m, c, d: m.coarse(c, d))(model, _nhwc(bb["backbone#0.0"]), desc3d)
+    _close(co, "loftr_coarse#0.0", stage[0])  # 3D stream
+    _close(co, "loftr_coarse#0.1", stage[1])  # query stream
+    win = mt["thr0.1/fine_preprocess#0.1"]
+    tok = np.transpose(mt["thr0.1/fine_preprocess#0.0"], (0, 2, 1))
+    out_win, out_tok = model.loftr_fine(jnp.asarray(win), jnp.asarray(tok))
+    _close(mt, "thr0.1/loftr_fine#0.1", out_win)
+    _close(mt, "thr0.1/loftr_fine#0.0", out_tok)

@@ -1,0 +1,92 @@
+"""`onepose convert`: full-size reference layouts end to end, reduced presets, and one-line errors."""
+
+import json
+
+import numpy as np
+import pytest
+from onepose_jax.cli import convert as convert_cli
+from onepose_jax.cli.main import main
+
+REF_NAMES = {"loftr_sfm": "LoFTR_for_OnePose_Plus", "loftr_outdoor": "LoFTR_outdoor", "matcher": "OnePosePlus_model"}
+
+
+def _save_layout(torch, path, keys, *, lightning=True, seed=0):
+    """torch.save a state_dict of the given key -> shape layout (random floats, int64 num_batches_tracked)."""
+    gen = torch.Generator().manual_seed(seed)
+    sd = {}
+    for k, shape in keys.items():
+        sd[("matcher." if lightning else "") + k] = (
+            torch.tensor(5, dtype=torch.int64) if k.endswith("num_batches_tracked") else torch.randn(shape, generator=gen))
+    obj = {"epoch": 7, "global_step": 70, "state_dict": sd, "hyper_parameters": {"lr": 1e-3}} if lightning else sd
+    torch.save(obj, path)
+    return sd
+
+
+def test_listed_by_the_dispatcher(capsys):
+    assert main([]) == 0
+    assert "convert" in capsys.readouterr().out
+    assert convert_cli.COMMAND == "convert" and convert_cli.HELP
+
+
+def test_full_size_sfm_loftr_end_to_end(parity_dir, tmp_path, capsys):
+    torch = pytest.importorskip("torch")
+    from onepose_jax.nets.checkpoint import load_model, read_manifest
+    from onepose_jax.nets.configs import LOFTR_SFM
+    from onepose_jax.nets.convert import to_torch_state_dict
+
+    keys = json.loads((parity_dir / "keys_default.json").read_text())["models"][REF_NAMES["loftr_sfm"]]["keys"]
+    sd = _save_layout(torch, tmp_path / "LoFTR_wsize9.ckpt", keys)
+    out = tmp_path / "sfm_loftr"
+    rc = main(["convert", "--input", str(tmp_path / "LoFTR_wsize9.ckpt"), "--output", str(out)])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert "loftr_sfm" in text and "207 tensors" in text and "11,495,664 parameters" in text and "epoch 7" in text
+    meta = read_manifest(out)["metadata"]
+    assert meta["model_kind"] == "loftr_sfm" and meta["preset"] == "LOFTR_SFM" and meta["source_epoch"] == 7
+    assert len(meta["source_sha256"]) == 64 and len(meta["dropped_keys"]) == 17
+    model, config = load_model(out)
+    assert config == LOFTR_SFM
+    back = to_torch_state_dict(model)
+    for k, v in back.items():
+        assert np.array_equal(v, sd["matcher." + k].numpy()), k
+
+
+def test_wrong_kind_reports_every_key(parity_dir, tmp_path, capsys):
+    torch = pytest.importorskip("torch")
+    keys = json.loads((parity_dir / "keys_default.json").read_text())["models"][REF_NAMES["loftr_outdoor"]]["keys"]
+    _save_layout(torch, tmp_path / "outdoor.ckpt", keys, lightning=False)
+    rc = main(["convert", "--input", str(tmp_path / "outdoor.ckpt"), "--output", str(tmp_path / "o"),
+               "--model", "loftr_sfm"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "Traceback" not in err
+    assert err.startswith("onepose convert: error: state_dict does not fit LoFTR")
+    # the SfM LoFTR has the same backbone and transformers but no fine_preprocess (4 keys)
+    assert "unexpected keys (4)" in err and "fine_preprocess.down_proj.weight [128, 256]" in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_bad_inputs_give_one_line_errors(tmp_path, capsys):
+    junk = tmp_path / "junk.ckpt"
+    junk.write_text("not a checkpoint")
+    cases = [
+        (["--input", str(tmp_path / "missing.ckpt")], "missing.ckpt: no such file"),
+        (["--input", str(junk)], "junk.ckpt: not a PyTorch checkpoint"),
+    ]
+    for extra, words in cases:
+        rc = main(["convert", "--output", str(tmp_path / "out"), *extra])
+        err = capsys.readouterr().err
+        assert rc == 1 and words in err and "Traceback" not in err
+        assert len(err.strip().splitlines()) == 1
+    (tmp_path / "exists").mkdir()
+    rc = main(["convert", "--input", str(junk), "--output", str(tmp_path / "exists")])
+    assert rc == 1 and "already exists" in capsys.readouterr().err
+
+
+def test_undetectable_kind_and_unknown_preset(tmp_path, capsys):
+    torch = pytest.importorskip("torch")
+    torch.save({"head.weight": torch.zeros(2, 2)}, tmp_path / "other.pth")
+    rc = main(["convert", "--input", str(tmp_path / "other.pth"), "--output", str(tmp_path / "o")])
+    assert rc == 1 and "cannot tell the model kind" in capsys.readouterr().err
+    rc = main(["convert", "--input", str(tmp_path / "other.pth"), "--output", str(tmp_path / "o"),
+               "--model", "matcher", "--preset", "LOFTR_SFM"])
+    assert rc == 1 and "preset LOFTR_SFM is a LoFTRConfig" in capsys.readouterr().err
