@@ -90,3 +90,27 @@ def test_undetectable_kind_and_unknown_preset(tmp_path, capsys):
     rc = main(["convert", "--input", str(tmp_path / "other.pth"), "--output", str(tmp_path / "o"),
                "--model", "matcher", "--preset", "LOFTR_SFM"])
     assert rc == 1 and "preset LOFTR_SFM is a LoFTRConfig" in capsys.readouterr().err
+
+
+def test_kornia_loftr_checkpoint_converts(tmp_path, capsys):
+    # A state_dict from a real torch LoFTR implementation (kornia's, same layout as official LoFTR; SPEC 8),
+    # saved inside a Lightning-style dict, converts with the model kind detected from its keys.
+    torch = pytest.importorskip("torch")
+    kornia_feature = pytest.importorskip("kornia.feature")
+    from onepose_jax.nets.checkpoint import load_model
+    from onepose_jax.nets.configs import LOFTR_OUTDOOR
+    from onepose_jax.nets.convert import to_torch_state_dict
+
+    torch.manual_seed(0)
+    net = kornia_feature.LoFTR(pretrained=None)
+    sd = net.state_dict()
+    torch.save({"epoch": 3, "state_dict": {"matcher." + k: v for k, v in sd.items()}}, tmp_path / "outdoor.ckpt")
+    rc = main(["convert", "--input", str(tmp_path / "outdoor.ckpt"), "--output", str(tmp_path / "out")])
+    text = capsys.readouterr().out
+    assert rc == 0 and "loftr_outdoor" in text and "[detected from the keys]" in text, text
+    model, config = load_model(tmp_path / "out")
+    assert config == LOFTR_OUTDOOR
+    back = to_torch_state_dict(model)
+    assert set(back) == {k for k in sd if not k.endswith("num_batches_tracked")}
+    for k, v in back.items():
+        assert np.array_equal(v, sd[k].numpy()), k
