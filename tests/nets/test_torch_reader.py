@@ -254,3 +254,69 @@ def test_unresolved_containers_keep_their_contents(tmp_path, protocol):
     contents = hp.items or (hp.args[-1] if hp.args else {})
     assert contents["lr"] == 0.1 and isinstance(contents["nested"], UnknownObject)
     assert obj["steps"].list_items == [1, 2] or obj["steps"].args[-1] == [1, 2]
+
+
+class _Global:
+    """Stands for a global (module, name) when hand-writing a pickle."""
+
+    def __init__(self, module, name):
+        self.module, self.name = module, name
+
+
+class _Call:
+    """Pickles as REDUCE of `func` on `args`."""
+
+    def __init__(self, func, args):
+        self.func, self.args = func, args
+
+
+class _HandPickler(pickle._Pickler):
+    """Pure-python pickler that writes _Global / _Call as GLOBAL / REDUCE and storage ids as persistent ids."""
+
+    dispatch = dict(pickle._Pickler.dispatch)
+
+    def _save_global(self, obj):
+        self.write(pickle.GLOBAL + f"{obj.module}\n{obj.name}\n".encode())
+
+    def _save_call(self, obj):
+        self.save(obj.func)
+        self.save(obj.args)
+        self.write(pickle.REDUCE)
+
+    dispatch[_Global] = _save_global
+    dispatch[_Call] = _save_call
+
+    def persistent_id(self, obj):
+        return obj[1] if isinstance(obj, tuple) and len(obj) == 2 and obj[0] == "__pid__" else None
+
+
+def _hand_pickle(obj) -> bytes:
+    buf = io.BytesIO()
+    _HandPickler(buf, protocol=2).dump(obj)
+    return buf.getvalue()
+
+
+def test_legacy_storage_views(tmp_path):
+    # torch < 1.6 could save a storage view: persistent id (..., root numel, (view key, offset, size)).
+    root = np.arange(12, dtype=np.float32) * 1.5
+    rebuild = _Global("torch._utils", "_rebuild_tensor_v2")
+    fstore = _Global("torch", "FloatStorage")
+    ordered = _Call(_Global("collections", "OrderedDict"), ())
+    view = ("__pid__", ("storage", fstore, "140", "cpu", 12, ("141", 2, 6)))
+    whole = ("__pid__", ("storage", fstore, "140", "cpu", 12, None))
+    sd = {"view": _Call(rebuild, (view, 1, (2, 2), (2, 1), False, ordered)),
+          "whole": _Call(rebuild, (whole, 0, (3, 4), (1, 3), False, ordered))}
+    data = b"".join([pickle.dumps(0x1950A86A20F9469CFC6C, protocol=2), pickle.dumps(1001, protocol=2),
+                     pickle.dumps({"protocol_version": 1001, "little_endian": True,
+                                   "type_sizes": {"short": 2, "int": 4, "long": 8}}, protocol=2),
+                     _hand_pickle(sd), pickle.dumps(["140"], protocol=2),
+                     (12).to_bytes(8, "little"), root.tobytes()])
+    (tmp_path / "old.pth").write_bytes(data)
+    ckpt = load_torch_checkpoint(tmp_path / "old.pth")
+    assert ckpt.format == "legacy"
+    np.testing.assert_array_equal(ckpt.state_dict["view"], root[2:8][[1, 2, 3, 4]].reshape(2, 2))
+    np.testing.assert_array_equal(ckpt.state_dict["whole"], root.reshape(4, 3).T)
+    bad = {"t": _Call(rebuild, (view, 4, (2, 2), (2, 1), False, ordered))}  # reaches past the 6-element view
+    (tmp_path / "oob.pth").write_bytes(data.replace(_hand_pickle(sd), _hand_pickle(bad)))
+    with pytest.raises(TorchCheckpointError, match="oob.pth: corrupt .*reaches element 7.* holds 6 elements"):
+        load_torch_checkpoint(tmp_path / "oob.pth")
