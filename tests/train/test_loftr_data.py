@@ -1,0 +1,180 @@
+"""LoFTR training pairs: determinism, exact geometry of rendered views and of homography pairs."""
+
+import dataclasses
+import functools
+
+import cv2
+import jax
+import numpy as np
+import pytest
+from onepose_jax.data.onepose import CaptureError
+from onepose_jax.train.loftr_data import (
+    PAIR_KEYS,
+    HomographyConfig,
+    LoftrPairs,
+    PairConfig,
+    homography_pair,
+    homography_to_planar,
+    relative_transform,
+    rotation_angle_deg,
+    warp_with_depth,
+)
+from onepose_jax.train.supervision import DEFAULT as SUPERVISION
+from onepose_jax.train.supervision import coarse_grid, coarse_supervision
+
+S = 64
+CFG = PairConfig(size=S, homography_prob=0.5, augment=None, length=1000)
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    """One rendered object (two sequences of 16 frames, clean images) written by data/synth."""
+    from onepose_jax.data.synth import PRESETS, load_bundled, render_capture
+
+    spec = next(o.spec for o in load_bundled().objects if o.spec.name == "cereal")
+    cfg = dataclasses.replace(PRESETS["tiny"], frames=16, full_size=(200, 150), crop_size=96, degrade=0.0)
+    out = tmp_path_factory.mktemp("cap") / "0002-cereal"
+    render_capture(spec, out, seed=3, config=cfg)
+    return out
+
+
+def _bilinear(img, pts):
+    return cv2.remap(img, pts[:, 0:1].astype(np.float32), pts[:, 1:2].astype(np.float32), cv2.INTER_LINEAR)[:, 0]
+
+
+def test_pairs_are_a_pure_function_of_seed_and_index(capture):
+    a, b = LoftrPairs([capture], CFG, seed=7), LoftrPairs([capture], CFG, seed=7)
+    kinds = set()
+    for k in range(6):
+        pa, pb = a.pair(k), b.pair(k)
+        assert tuple(pa) == PAIR_KEYS
+        for key in PAIR_KEYS:
+            np.testing.assert_array_equal(pa[key], pb[key])
+        kinds.add(bool(pa["is_homography"]))
+    assert kinds == {True, False}  # both kinds drawn
+    assert np.abs(a.pair(0)["image0"] - LoftrPairs([capture], CFG, seed=8).pair(0)["image0"]).max() > 0
+
+
+def test_batches_follow_the_trainer_order_and_resume_exactly(capture):
+    src = LoftrPairs([capture], dataclasses.replace(CFG, augment=PairConfig().augment), seed=0)
+    it = src.batches(seed=5, batch_size=2, start_step=0)
+    first = [next(it) for _ in range(3)]
+    step, resumed = next(src.batches(seed=5, batch_size=2, start_step=2))
+    assert step == first[2][0] == 2
+    for key in PAIR_KEYS:
+        np.testing.assert_array_equal(resumed[key], first[2][1][key])
+    b = first[0][1]
+    assert b["image0"].shape == (2, S, S) and b["image0"].dtype == np.float32
+    assert b["K0"].shape == (2, 3, 3) and b["T_cam1_obj"].shape == (2, 4, 4) and b["is_homography"].dtype == bool
+    assert 0.0 <= b["image0"].min() and b["image1"].max() <= 1.0
+
+
+@pytest.mark.parametrize("wide_prob", [0.0, 1.0])
+def test_rendered_views_have_exact_geometry(capture, wide_prob):
+    """Warping with the pair's depth, K and poses lands on the same content: of all shifts of the warp by
+    multiples of half a pixel up to 1 px, the unshifted warp has the lowest photometric error."""
+    cfg = dataclasses.replace(CFG, homography_prob=0.0, wide_prob=wide_prob)
+    src = LoftrPairs([capture], cfg, seed=1)
+    shifts = np.arange(-1.0, 1.01, 0.5)
+    for k in range(3):
+        p = src.pair(k)
+        assert cfg.min_deg <= rotation_angle_deg(p["T_cam0_obj"], p["T_cam1_obj"]) <= cfg.max_deg
+        v, u = np.mgrid[4 : S - 4, 4 : S - 4]
+        pts = np.stack([u.ravel(), v.ravel()], 1).astype(np.float64)
+        T10 = relative_transform(p["T_cam1_obj"], p["T_cam0_obj"])
+        w, valid = warp_with_depth(pts, p["depth0"], p["K0"], p["K1"], T10, p["depth1"], rel_thr=0.05)
+        valid &= (w[:, 0] > 3) & (w[:, 0] < S - 4) & (w[:, 1] > 3) & (w[:, 1] < S - 4)
+        assert valid.mean() > 0.1
+        i0 = p["image0"][pts[valid, 1].astype(int), pts[valid, 0].astype(int)]
+        err = np.array([[np.abs(_bilinear(p["image1"], w[valid] + [dx, dy]) - i0).mean() for dx in shifts]
+                        for dy in shifts])
+        assert np.unravel_index(err.argmin(), err.shape) == (2, 2), (k, np.round(err, 3))
+
+
+def test_object_centric_view_is_the_color_crop_with_scaled_intrinsics(capture):
+    from onepose_jax.data.onepose import read_sequence
+
+    seq = read_sequence(sorted(p for p in capture.iterdir() if p.is_dir())[0], extras=("depth",))
+    src = LoftrPairs([seq.path], dataclasses.replace(CFG, homography_prob=0.0), seed=0)
+    view = src.views.view(0, 3, S, False, np.random.default_rng(0), src.config)
+    crop = cv2.imread(str(seq.image_paths[3]), cv2.IMREAD_GRAYSCALE)
+    r = S / crop.shape[0]
+    # the box corners, projected with the view's K, land on the crop's box corners scaled by r (+ centre shift)
+    from onepose_jax.data.onepose import read_box
+    from onepose_jax.data.synth import project
+
+    box = read_box(capture)
+    np.testing.assert_allclose(project(view["K"], view["T_cam_obj"], box),
+                               project(seq.K_crop[3], seq.T_cam_obj[3], box) * r + (r - 1) / 2, atol=1e-9)
+    np.testing.assert_allclose(view["image"], cv2.resize(crop, (S, S), interpolation=cv2.INTER_AREA) / 255.0,
+                               atol=1e-6)
+
+
+def _checkerboard(h=300, w=400, cell=16):
+    v, u = np.mgrid[:h, :w]
+    return (((u // cell) + (v // cell)) % 2).astype(np.float32)
+
+
+def test_homography_gt_lands_on_the_same_checkerboard_square():
+    rng = np.random.default_rng(0)
+    cfg = HomographyConfig(patch=(0.9, 1.0), scale=(0.9, 1.1))  # little zoom: squares stay ~15 px
+    p = homography_pair(_checkerboard(), rng, 128, cfg)
+    H = p["H_0to1"].astype(np.float64)
+    v, u = np.mgrid[2:126:3, 2:126:3]
+    pts = np.stack([u.ravel(), v.ravel()], 1).astype(np.float64)
+    i0 = p["image0"][pts[:, 1].astype(int), pts[:, 0].astype(int)]
+    q = np.c_[pts, np.ones(len(pts))] @ H.T
+    w = q[:, :2] / q[:, 2:]
+    ok = (w > 2).all(1) & (w < 125).all(1) & ((i0 < 0.05) | (i0 > 0.95))  # away from image 0's square edges
+    agree = np.abs(_bilinear(p["image1"], w[ok]) - i0[ok]) < 0.5
+    assert ok.sum() > 300 and agree.mean() > 0.97
+    # control: a warp one square (~15 px) off flips the colour almost everywhere
+    flipped = np.abs(_bilinear(p["image1"], w[ok] + [15.5, 0.0]) - i0[ok]) < 0.5
+    assert flipped.mean() < 0.5
+
+
+def test_planar_representation_reproduces_the_homography():
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        p = homography_pair(_checkerboard(), rng, 96, HomographyConfig(max_angle_deg=90, perspective=0.15))
+        H = p["H_0to1"].astype(np.float64)
+        planar = homography_to_planar(H, 96)
+        assert np.linalg.det(planar["T_cam1_obj"][:3, :3]) == pytest.approx(1.0)
+        pts = rng.uniform(0, 95, (200, 2))
+        q = np.c_[pts, np.ones(200)] @ H.T
+        T10 = relative_transform(planar["T_cam1_obj"], planar["T_cam0_obj"])
+        w, valid = warp_with_depth(pts, planar["depth0"], planar["K0"], planar["K1"], T10)
+        np.testing.assert_allclose(w[valid], (q[:, :2] / q[:, 2:])[valid], atol=1e-6)
+        # depth1 is the same plane seen from camera 1: warping back returns the start points
+        inside = valid & (w > 0).all(1) & (w < 95).all(1)
+        back, ok = warp_with_depth(np.rint(w[inside]), planar["depth1"], planar["K1"], planar["K0"],
+                                   np.linalg.inv(T10))
+        q_back = np.c_[np.rint(w[inside]), np.ones(inside.sum())] @ np.linalg.inv(H).T
+        np.testing.assert_allclose(back[ok], (q_back[:, :2] / q_back[:, 2:])[ok], atol=1e-6)
+        assert ok.all()
+
+
+def test_supervision_on_homography_pairs_matches_the_homography():
+    """train.supervision's depth GT, fed a homography pair as is, puts grid points where H does."""
+    src = LoftrPairs((), dataclasses.replace(CFG, homography_prob=1.0), seed=2)
+    p = src.pair(0)
+    gt = jax.jit(functools.partial(coarse_supervision, config=dataclasses.replace(SUPERVISION, z_eps=0.0)))
+    sup = gt(p["depth0"], p["depth1"], p["K0"], p["K1"], p["T_cam0_obj"], p["T_cam1_obj"])
+    grid = np.asarray(coarse_grid((S, S), 8), np.float64)
+    q = np.c_[grid, np.ones(len(grid))] @ p["H_0to1"].astype(np.float64).T
+    m = np.asarray(sup.matched0)
+    assert m.sum() > 10
+    np.testing.assert_allclose(np.asarray(sup.w_kpts0)[m], (q[:, :2] / q[:, 2:])[m], atol=2e-3)
+
+
+def test_errors_name_the_problem(tmp_path, capture):
+    seq = tmp_path / "seq"
+    (seq / "color").mkdir(parents=True)
+    with pytest.raises(CaptureError):
+        LoftrPairs([seq], CFG)
+    with pytest.raises(ValueError, match="multiple of 8"):
+        PairConfig(size=60)
+    with pytest.raises(ValueError, match="no frame pairs"):
+        LoftrPairs([capture], dataclasses.replace(CFG, min_deg=0.0, max_deg=1e-3))
+    with pytest.raises(ValueError, match="index"):
+        LoftrPairs((), CFG).pair(-1)
