@@ -158,16 +158,16 @@ def _host_batch(data: DataSource, cfg: TrainConfig, step: int, rows: slice) -> A
     return jax.tree.map(shape, out)
 
 
+def _without_cosmetic(full_cfg: dict[str, Any]) -> dict[str, Any]:
+    train_part = {k: v for k, v in full_cfg.get("train", {}).items() if k not in _COSMETIC}
+    return {**full_cfg, "train": train_part}
+
+
 def _check_config(workdir: Path, full_cfg: dict[str, Any]) -> None:
     """Write config.json, or check that a resumed run uses the same (non-cosmetic) config."""
     path = workdir / "config.json"
-    if path.exists():
-        old = json.loads(path.read_text())
-        strip = lambda d: {**d, "train": {k: v for k, v in d.get("train", {}).items() if k not in _COSMETIC}}  # noqa: E731
-        if strip(old) != strip(full_cfg):
-            raise ValueError(
-                f"{path} holds a different config than this run; resume with the same config or use a new workdir"
-            )
+    if path.exists() and _without_cosmetic(json.loads(path.read_text())) != _without_cosmetic(full_cfg):
+        raise ValueError(f"{path} holds a different config than this run; resume with the same config or use a new workdir")
     atomic_write_text(path, json.dumps(full_cfg, indent=2, sort_keys=True) + "\n")
 
 
@@ -221,6 +221,8 @@ def train(
         params, rest, opt_state, key_data = state["params"], state["rest"], state["opt_state"], state["key"]
         if int(meta["step"]) != start:
             raise ValueError(f"checkpoint {start} records step {meta['step']}")
+        if _without_cosmetic(meta["config"]) != _without_cosmetic(full_cfg):
+            raise ValueError(f"checkpoint {start} in {workdir} was written with a different config")
     key = jax.random.wrap_key_data(key_data)
 
     step_fn = make_train_step(graphdef, task.loss_fn, optimizer, schedule, accum_steps=cfg.optim.accum_steps, mesh=mesh)

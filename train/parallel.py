@@ -100,5 +100,15 @@ def put_batch(host_batch: Any, sharding: NamedSharding, *, global_batch: int, ba
 
 
 def replicate(tree: Any, mesh: Mesh) -> Any:
-    """Place every leaf of `tree` fully replicated on the mesh."""
-    return jax.device_put(tree, replicated(mesh))
+    """Place every leaf of `tree` fully replicated on the mesh (every process passes the same values).
+
+    Built from host copies with make_array_from_callback, which also works when the mesh spans
+    devices of other processes (a plain device_put of a local array does not).
+    """
+    sharding = replicated(mesh)
+
+    def put(x):
+        host = np.asarray(x)
+        return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+    return jax.tree.map(put, tree)
