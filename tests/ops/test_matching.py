@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from onepose_jax.ops.attention import masked_softmax
 from onepose_jax.ops.matching import (
     Matches,
     border_mask,
@@ -173,7 +174,10 @@ L, S = 7, 9
 def _conf_and_grad(sim, mask0, mask1):
     conf = dual_softmax(sim, mask0, mask1)
     grad = jax.grad(lambda x: jnp.sum(dual_softmax(x, mask0, mask1) ** 2))(sim)
-    return conf, grad
+    # The two factors, from the same masked softmax dual_softmax uses.
+    block = mask0[:, None] & mask1[None, :]
+    factors = (masked_softmax(sim, block, axis=-2), masked_softmax(sim, block, axis=-1))
+    return conf, grad, factors
 
 
 _sim = st.integers(0, 2**31 - 1).map(
@@ -186,25 +190,28 @@ _mask = st.lists(st.booleans(), min_size=L + S, max_size=L + S).map(np.array)
 @given(sim=_sim, m=_mask)
 def test_dual_softmax_properties(sim, m):
     mask0, mask1 = m[:L], m[L:]
-    conf, grad = _conf_and_grad(sim, mask0, mask1)
-    conf = np.asarray(conf)
+    conf, grad, (over_l, over_s) = _conf_and_grad(sim, mask0, mask1)
+    conf, over_l, over_s = np.asarray(conf), np.asarray(over_l), np.asarray(over_s)
     assert np.all(conf >= 0) and np.all(conf <= 1)
     assert np.all(np.isfinite(np.asarray(grad)))
     # Masked rows and columns are exactly zero.
     assert np.all(conf[~mask0] == 0) and np.all(conf[:, ~mask1] == 0)
-    # Each softmax factor sums to one over its axis on the real block.
     rows, cols = np.flatnonzero(mask0), np.flatnonzero(mask1)
     if rows.size and cols.size:
+        # Each softmax factor sums to one over its axis on the real block; conf is their product.
+        np.testing.assert_allclose(over_l[np.ix_(rows, cols)].sum(0), 1, rtol=1e-5)
+        np.testing.assert_allclose(over_s[np.ix_(rows, cols)].sum(1), 1, rtol=1e-5)
+        np.testing.assert_allclose(conf, over_l * over_s, rtol=1e-6, atol=1e-30)  # XLA flushes denormals
+        # Against an independent float64 computation on the real block alone.
         block = sim[np.ix_(rows, cols)].astype(np.float64)
         sm_s = np.exp(block - block.max(1, keepdims=True))
         sm_s /= sm_s.sum(1, keepdims=True)
         sm_l = np.exp(block - block.max(0, keepdims=True))
         sm_l /= sm_l.sum(0, keepdims=True)
-        np.testing.assert_allclose(sm_s.sum(1), 1, rtol=1e-12)
         np.testing.assert_allclose(conf[np.ix_(rows, cols)], sm_s * sm_l, rtol=1e-4, atol=1e-7)
         # Masked entries do not change the real ones: their logits are irrelevant.
         other = np.where(mask0[:, None] & mask1[None], sim, 1e3).astype(np.float32)
-        np.testing.assert_array_equal(np.asarray(_conf_and_grad(other, mask0, mask1)[0]), conf)
+        np.testing.assert_array_equal(np.asarray(_conf_and_grad(jnp.asarray(other), mask0, mask1)[0]), conf)
 
 
 @jax.jit
