@@ -122,8 +122,18 @@ def test_four_devices_match_one(tmp_path):
     assert "not divisible" in res["indivisible_error"]
 
 
-def test_distributed_init_only_when_asked():
+def test_distributed_init_only_when_asked(monkeypatch):
+    import jax
+
+    calls = []
+    monkeypatch.setattr(jax.distributed, "initialize", lambda **kw: calls.append(kw))
     assert maybe_initialize_distributed({}) is False
+    assert calls == []
+    env = {"JAX_COORDINATOR_ADDRESS": "10.0.0.1:1234", "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "1"}
+    assert maybe_initialize_distributed(env) is True
+    assert calls == [{"coordinator_address": "10.0.0.1:1234", "num_processes": 2, "process_id": 1}]
+    assert maybe_initialize_distributed({"ONEPOSE_DISTRIBUTED": "auto"}) is True
+    assert calls[-1] == {}
     assert maybe_initialize_distributed({"ONEPOSE_DISTRIBUTED": ""}) is False
     with pytest.raises(ValueError, match="JAX_PROCESS_ID"):
         maybe_initialize_distributed({"JAX_COORDINATOR_ADDRESS": "10.0.0.1:1234", "JAX_NUM_PROCESSES": "2"})

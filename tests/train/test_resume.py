@@ -179,6 +179,10 @@ def test_resume_with_other_config_is_refused(tmp_path):
     # cosmetic fields may change
     res = train(Net(nnx.Rngs(0)), Task(loss_fn, data), dataclasses.replace(cfg, log_every=5))
     assert res.start_step == res.step == 6
+    # the config recorded in the checkpoint is checked too, even without config.json
+    (tmp_path / "config.json").unlink()
+    with pytest.raises(ValueError, match="checkpoint 6 .* different config"):
+        train(Net(nnx.Rngs(0)), Task(loss_fn, data), dataclasses.replace(cfg, seed=4))
 
 
 if __name__ == "__main__":
