@@ -33,6 +33,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--model", default="auto", choices=_KINDS, help="model kind (default: detect from the keys)")
     p.add_argument("--preset", default=None,
                    help="config preset in onepose_jax.nets.configs to use instead of the kind's reference size")
+    p.add_argument("--reference-config", default=None, type=Path,
+                   help="JSON of the reference's own config for a non-default size: LoFTR's lower-case "
+                        "cfg.LOFTR dict (loftr kinds) or the matcher's model.OnePosePlus block (matcher)")
     p.add_argument("--strip-prefix", default="matcher.",
                    help="key prefix to remove (the Lightning attribute; default 'matcher.'; '' for none)")
     p.add_argument("--temp-bug-fix", default="preset", choices=("preset", "true", "false"),
@@ -49,11 +52,25 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def _config_for(kind: str, preset: str | None):
+def _config_for(kind: str, preset: str | None, reference_config: Path | None):
+    import json
+
     from onepose_jax.nets import configs
     from onepose_jax.nets.convert import model_class_and_preset
 
     cls, config = model_class_and_preset(kind)
+    if preset is not None and reference_config is not None:
+        raise ValueError("give --preset or --reference-config, not both")
+    if reference_config is not None:
+        try:
+            ref = json.loads(reference_config.read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise ValueError(f"{reference_config}: cannot read the reference config ({err})") from err
+        build = configs.matcher_config_from_reference if kind == "matcher" else configs.loftr_config_from_reference
+        try:
+            return cls, build(ref), None
+        except (KeyError, TypeError) as err:
+            raise ValueError(f"{reference_config}: not a reference {kind} config (missing or bad {err})") from err
     if preset is None:
         return cls, config, None
     chosen = getattr(configs, preset, None)
@@ -77,14 +94,14 @@ def convert(args: argparse.Namespace) -> str:
     ckpt = load_torch_checkpoint(args.input)
     strip = args.strip_prefix or None
     kind = detect_model_kind(ckpt.state_dict, strip=strip) if args.model == "auto" else args.model
-    cls, config, preset = _config_for(kind, args.preset)
+    cls, config, preset = _config_for(kind, args.preset, args.reference_config)
     if args.temp_bug_fix != "preset":
         config = dataclasses.replace(config, temp_bug_fix=args.temp_bug_fix == "true")
     # Shapes only: the converted arrays replace every Param/BatchStat, so no random init is needed.
     model = abstract_model(cls, config)
     state, report = convert_state_dict(model, ckpt.state_dict, strip=strip)
     nnx.update(model, state)
-    preset = preset or MODEL_KINDS[kind][2]
+    preset = preset or (f"from {args.reference_config}" if args.reference_config else MODEL_KINDS[kind][2])
     metadata = {
         "converted_from": str(args.input.resolve()), "source_sha256": _sha256(args.input),
         "source_format": ckpt.format, "source_container": ckpt.container, "model_kind": kind, "preset": preset,
@@ -101,7 +118,7 @@ def convert(args: argparse.Namespace) -> str:
     extra = f", epoch {metadata['source_epoch']}" if "source_epoch" in metadata else ""
     return "\n".join([
         f"read    {args.input} ({ckpt.format} format, {ckpt.container}{extra}): {len(ckpt.state_dict)} tensors",
-        f"model   {kind} -> {cls.__name__} with preset {preset} ({MODEL_KINDS[kind][3]})"
+        f"model   {kind} -> {cls.__name__}, config {preset} ({MODEL_KINDS[kind][3]})"
         + (" [detected from the keys]" if args.model == "auto" else ""),
         f"loaded  {report.n_tensors} tensors, {report.n_params:,} parameters + "
         f"{report.n_values - report.n_params:,} BatchNorm statistics; "

@@ -114,3 +114,38 @@ def test_kornia_loftr_checkpoint_converts(tmp_path, capsys):
     assert set(back) == {k for k in sd if not k.endswith("num_batches_tracked")}
     for k, v in back.items():
         assert np.array_equal(v, sd[k].numpy()), k
+
+
+@pytest.mark.parametrize("name, kind", [("loftr_small", "loftr_outdoor"), ("sfmloftr_small", "loftr_sfm"),
+                                        ("onepose_small", "matcher")])
+def test_reduced_fixtures_with_reference_config(parity_dir, tmp_path, capsys, name, kind):
+    torch = pytest.importorskip("torch")
+    from onepose_jax.nets.checkpoint import load_model
+    from onepose_jax.nets.convert import to_torch_state_dict
+
+    z = np.load(parity_dir / f"{name}_weights.npz")
+    sd = {k[3:]: z[k] for k in z.files if k.startswith("sd/")}
+    torch.save({"state_dict": {"matcher." + k: torch.from_numpy(v) for k, v in sd.items()}}, tmp_path / "w.ckpt")
+    (tmp_path / "cfg.json").write_text(json.dumps(json.loads(str(z["meta"]))["config"]))
+    args = ["convert", "--input", str(tmp_path / "w.ckpt"), "--output", str(tmp_path / "out"),
+            "--reference-config", str(tmp_path / "cfg.json")]
+    assert main(args) == 0
+    assert f"model   {kind} ->" in capsys.readouterr().out
+    model, config = load_model(tmp_path / "out")
+    assert config.backbone.block_dims == (32, 48, 64)
+    for k, v in to_torch_state_dict(model).items():
+        assert np.array_equal(v, sd[k]), k
+    # the reference-size preset does not fit these widths: every mis-shaped key is listed
+    assert main(["convert", "--input", str(tmp_path / "w.ckpt"), "--output", str(tmp_path / "o2")]) == 1
+    err = capsys.readouterr().err
+    assert "wrong shape or dtype" in err and "backbone.conv1.weight: expected [128, 1, 7, 7], got [32, 1, 7, 7]" in err
+
+
+def test_bad_reference_config(tmp_path, capsys):
+    torch = pytest.importorskip("torch")
+    torch.save({"backbone.x": torch.zeros(1), "loftr_coarse.x": torch.zeros(1), "loftr_fine.x": torch.zeros(1)},
+               tmp_path / "w.pth")
+    (tmp_path / "cfg.json").write_text(json.dumps({"coarse": {}}))
+    rc = main(["convert", "--input", str(tmp_path / "w.pth"), "--output", str(tmp_path / "o"),
+               "--reference-config", str(tmp_path / "cfg.json")])
+    assert rc == 1 and "cfg.json: not a reference loftr_sfm config" in capsys.readouterr().err
