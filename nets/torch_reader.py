@@ -21,6 +21,7 @@ from __future__ import annotations
 import collections
 import io
 import pickle
+import tarfile
 import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -340,9 +341,11 @@ def read_torch_file(path: str | Path) -> tuple[Any, str]:
             return _read_legacy(path, data), "legacy"
     except TorchCheckpointError:
         raise
-    except (pickle.UnpicklingError, zipfile.BadZipFile, EOFError, ValueError, TypeError, KeyError,
-            AttributeError, IndexError, MemoryError) as err:
+    except Exception as err:  # a damaged or hostile file can fail anywhere in unpickling: name it, no traceback
         raise TorchCheckpointError(f"{path}: corrupt PyTorch checkpoint ({type(err).__name__}: {err})") from err
+    if tarfile.is_tarfile(path):
+        raise TorchCheckpointError(f"{path}: tar-format checkpoint of torch < 0.4 is not supported; re-save it "
+                                   "with torch.save in any torch >= 1.0")
     raise TorchCheckpointError(
         f"{path}: not a PyTorch checkpoint (neither a torch zip archive nor a legacy torch.save pickle)")
 

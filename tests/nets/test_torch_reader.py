@@ -195,6 +195,12 @@ def test_bad_files_name_the_file(tmp_path):
         zf.writestr("readme.txt", "x")
     with pytest.raises(TorchCheckpointError, match=r"other.zip: zip archive without"):
         read_state_dict(tmp_path / "other.zip")
+    import tarfile
+
+    with tarfile.open(tmp_path / "old.tar", "w") as tf:
+        tf.add(text, arcname="sys_info")
+    with pytest.raises(TorchCheckpointError, match="old.tar: tar-format checkpoint of torch < 0.4"):
+        read_state_dict(tmp_path / "old.tar")
     junk = tmp_path / "junk.pth"
     junk.write_bytes(b"\x80\x02" + b"\xff" * 20)
     with pytest.raises(TorchCheckpointError, match="junk.pth"):
