@@ -69,18 +69,20 @@ def batch_sharding(mesh: Mesh, *, batch_axis: int = 1) -> NamedSharding:
 
 
 def local_batch_slice(global_batch: int, mesh: Mesh) -> slice:
-    """Which rows of the global micro-batch this process loads (its devices' share).
+    """Which rows of the global micro-batch this process loads: those its devices hold.
 
-    Rows are split in process order, equal shares; needs global_batch divisible by the number
-    of devices.
+    Read from the batch sharding itself, so it is right whatever the device order of the mesh;
+    needs global_batch divisible by the number of devices and this process's rows contiguous.
     """
     n_dev = mesh.devices.size
     if global_batch % n_dev:
         raise ValueError(f"batch_size {global_batch} is not divisible by the {n_dev} data-parallel devices")
-    n_proc = jax.process_count()
-    per_proc = global_batch // n_proc
-    start = jax.process_index() * per_proc
-    return slice(start, start + per_proc)
+    spans = NamedSharding(mesh, PartitionSpec(DATA_AXIS)).addressable_devices_indices_map((global_batch,))
+    rows = sorted({(idx[0].start or 0, global_batch if idx[0].stop is None else idx[0].stop) for idx in spans.values()})
+    for (_, stop), (start, _) in zip(rows, rows[1:], strict=False):
+        if start != stop:
+            raise ValueError(f"this process's rows of the batch are not contiguous: {rows}")
+    return slice(rows[0][0], rows[-1][1])
 
 
 def put_batch(host_batch: Any, sharding: NamedSharding, *, global_batch: int, batch_axis: int = 1) -> Any:
