@@ -103,17 +103,26 @@ def test_normalize_keypoints_3d_matches_torch(b, n):
     np.testing.assert_allclose(ours, ref, rtol=1e-5, atol=1e-6)
 
 
+_N_PAD = 16
+_normalize_jit = jax.jit(normalize_keypoints_3d)
+
+
 @settings(max_examples=30, deadline=None)
-@given(seed=st.integers(0, 2**31 - 1), n_real=st.integers(2, 12), n_pad=st.integers(0, 6))
-def test_normalize_keypoints_3d_padding_invariant(seed, n_real, n_pad):
+@given(seed=st.integers(0, 2**31 - 1), n_real=st.integers(2, _N_PAD))
+def test_normalize_keypoints_3d_padding_invariant(seed, n_real):
+    """Padded points (any values) change nothing for the real ones; one static shape, one compile."""
     rng = np.random.default_rng(seed)
-    real = rng.standard_normal((2, n_real, 3)).astype(np.float32)
-    pad = (rng.standard_normal((2, n_pad, 3)) * 100).astype(np.float32)
-    kpts = np.concatenate([real, pad], axis=1)
-    valid = np.concatenate([np.ones((2, n_real), bool), np.zeros((2, n_pad), bool)], axis=1)
-    padded = np.asarray(normalize_keypoints_3d(kpts, valid))[:, :n_real]
-    plain = np.asarray(normalize_keypoints_3d(real))
-    np.testing.assert_allclose(padded, plain, rtol=1e-5, atol=1e-6)
+    real = rng.standard_normal((2, n_real, 3))
+    valid = np.zeros((2, _N_PAD), bool)
+    valid[:, :n_real] = True
+    kpts = (rng.standard_normal((2, _N_PAD, 3)) * 100).astype(np.float32)
+    kpts[:, :n_real] = real
+    out = np.asarray(_normalize_jit(kpts, valid))[:, :n_real]
+    # Independent float64 formula on the real points only (SPEC 1.5).
+    r64 = kpts[:, :n_real].astype(np.float64)
+    ext = r64[0].max(0) - r64[0].min(0)
+    ref = (r64 - r64.mean(1, keepdims=True)) / (0.6 * ext.max())
+    np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-6)
 
 
 def test_normalize_keypoints_3d_shape_errors():
