@@ -1,5 +1,7 @@
 """Linear and full attention against torch implementations written from SPEC 1.6 / LoFTR's FullAttention."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -194,3 +196,51 @@ def test_attention_gradients_finite(seed, scale, p_keep):
     q_mask = rng.random((1, 6)) < p_keep
     for g in _attention_grad(q, k, v, q_mask, kv_mask):
         assert np.all(np.isfinite(np.asarray(g)))
+
+
+def _encoder_layer(sd, prefix, x, source, nhead):
+    """LoFTR's encoder layer (SPEC 1.6) in jnp around our linear_attention, from PyTorch weights."""
+
+    def linear(name, a):
+        return a @ jnp.asarray(sd[f"{prefix}.{name}.weight"]).T
+
+    def layer_norm(name, a):
+        mean = a.mean(-1, keepdims=True)
+        var = jnp.square(a - mean).mean(-1, keepdims=True)
+        scale, bias = jnp.asarray(sd[f"{prefix}.{name}.weight"]), jnp.asarray(sd[f"{prefix}.{name}.bias"])
+        return (a - mean) / jnp.sqrt(var + 1e-5) * scale + bias
+
+    b, n, c = x.shape
+    heads = (b, -1, nhead, c // nhead)
+    q = linear("q_proj", x).reshape(heads)
+    k = linear("k_proj", source).reshape(heads)
+    v = linear("v_proj", source).reshape(heads)
+    msg = linear("merge", linear_attention(q, k, v).reshape(b, n, c))
+    msg = layer_norm("norm1", msg)
+    msg = linear("mlp.2", jax.nn.relu(linear("mlp.0", jnp.concatenate([x, msg], -1))))
+    return x + layer_norm("norm2", msg)
+
+
+def test_linear_attention_in_loftr_layers_matches_fixture(parity_dir):
+    """Layers 1 (cross) and 2 (self) of the small LoFTR from the stored previous-layer outputs."""
+    z = np.load(parity_dir / "loftr_small_coarse.npz")
+    w = np.load(parity_dir / "loftr_small_weights.npz")
+    sd = {k[3:]: w[k] for k in w.files if k.startswith("sd/")}
+    meta = json.loads(str(z["meta"]))["arrays"]
+    nhead = 4  # loftr_small config: coarse.nhead
+
+    def check(name, ours):
+        ref = z[name]
+        atol = max(1e-5 * float(np.abs(ref).max()), 10 * meta[name]["fp64_dev"])
+        np.testing.assert_allclose(np.asarray(ours), ref, rtol=0, atol=atol, err_msg=name)
+
+    f0, f1 = z["loftr_coarse.layers.0#0.0"], z["loftr_coarse.layers.0#1.0"]
+    # Cross layer, sequential update (LoFTR): feat1 attends to the updated feat0.
+    new0 = _encoder_layer(sd, "loftr_coarse.layers.1", f0, f1, nhead)
+    check("loftr_coarse.layers.1#0.0", new0)
+    check(
+        "loftr_coarse.layers.1#1.0",
+        _encoder_layer(sd, "loftr_coarse.layers.1", f1, z["loftr_coarse.layers.1#0.0"], nhead),
+    )
+    g0 = z["loftr_coarse.layers.1#0.0"]
+    check("loftr_coarse.layers.2#0.0", _encoder_layer(sd, "loftr_coarse.layers.2", g0, g0, nhead))
