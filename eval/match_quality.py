@@ -278,7 +278,21 @@ def stereo_pairs() -> list[dict]:
     T1[0, 3] = -c["baseline_m"]
     return [{"image0": gray[0], "image1": gray[1], "depth0": depth0.astype(np.float32),
              "depth1": np.zeros((h, w), np.float32), "K0": K0, "K1": K1, "T_cam0_obj": np.eye(4),
-             "T_cam1_obj": T1, "H_0to1": np.zeros((3, 3)), "is_homography": np.asarray(False)}]
+             "T_cam1_obj": T1, "H_0to1": np.zeros((3, 3)), "is_homography": np.asarray(False),
+             "name": "middlebury2014:motorcycle"}]
+
+
+def standard_pair_sets(capture_dirs: Sequence[str | Path], n_rendered: int = 100, n_homography: int = 30,
+                       seed: int = 0, size: int = 256, stereo: bool = True) -> dict[str, list[dict]]:
+    """The issue's pair sets: "rendered" (`heldout_pairs`, 10-40 degrees; skipped without captures),
+    "homography" (`homography_eval_pairs` of held-out photos) and "stereo" (`stereo_pairs`)."""
+    sets = {}
+    if capture_dirs:
+        sets["rendered"] = heldout_pairs(capture_dirs, n_rendered, seed, size=size)
+    sets["homography"] = homography_eval_pairs(n_homography, seed, size=size)
+    if stereo:
+        sets["stereo"] = stereo_pairs()
+    return sets
 
 
 # ------------------------------------------------------------------------------------------------ running
@@ -291,8 +305,9 @@ def evaluate_pair(match: Matcher, pair: Mapping, config: MatchQualityConfig = DE
     seconds = time.perf_counter() - t0
     kpts0, kpts1 = np.asarray(kpts0, np.float64).reshape(-1, 2), np.asarray(kpts1, np.float64).reshape(-1, 2)
     err = match_errors(pair, kpts0, kpts1, config)
-    rec = {"n_matches": int(len(err)), "n_correct": int(np.sum(err < config.precision_px)),
-           "n_unverifiable": int(np.sum(~np.isfinite(err))), "seconds": seconds}
+    rec = {"name": str(pair.get("name", "")), "n_matches": int(len(err)),
+           "n_correct": int(np.sum(err < config.precision_px)), "n_unverifiable": int(np.sum(~np.isfinite(err))),
+           "seconds": seconds}
     rec["precision"] = rec["n_correct"] / rec["n_matches"] if rec["n_matches"] else 0.0
     T10 = relative_transform(pair["T_cam1_obj"], pair["T_cam0_obj"])
     if not bool(pair["is_homography"]) and np.linalg.norm(T10[:3, 3]) > 0:

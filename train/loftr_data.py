@@ -9,6 +9,7 @@ into batches and `train.supervision.coarse_supervision` computes the GT for all 
     T_cam0_obj, T_cam1_obj  [4, 4] float32 object -> camera
     H_0to1           [3, 3] float32 homography image 0 -> image 1 (homography pairs; zeros for renders)
     is_homography    bool
+    name             str, where the pair comes from (not stacked by `load`)
 
 Rendered pairs (`data/synth.py` captures with `depth/`): two frames of one sequence (its scene is rigid in
 the object frame) whose relative rotation lies in `[min_deg, max_deg]`, each view either the SfM's
@@ -287,10 +288,11 @@ def homography_pair(photo: np.ndarray, rng: np.random.Generator, size: int, conf
             "is_homography": True}
 
 
-def _finish(pair: dict) -> dict:
-    """Cast a pair to the module's dtypes (float32 arrays, bool flag), keys in PAIR_KEYS order."""
+def _finish(pair: dict, name: str) -> dict:
+    """Cast a pair to the module's dtypes (float32 arrays, bool flag), keys in PAIR_KEYS order, then name."""
     out = {k: np.asarray(pair[k], np.float32) for k in PAIR_KEYS[:-1]}
     out["is_homography"] = np.asarray(bool(pair["is_homography"]))
+    out["name"] = name
     return out
 
 
@@ -436,14 +438,14 @@ class LoftrPairs:
         if self.views is None or rng.random() < cfg.homography_prob:
             best, best_ov = None, -1.0
             for _ in range(cfg.max_tries):
-                photo = photo_gray(cfg.photos[int(rng.integers(len(cfg.photos)))])
-                p = homography_pair(photo, rng, cfg.size, cfg.homography)
+                photo = cfg.photos[int(rng.integers(len(cfg.photos)))]
+                p = homography_pair(photo_gray(photo), rng, cfg.size, cfg.homography)
                 ov = pair_overlap(p, cfg.coarse_stride)
                 if ov > best_ov:
-                    best, best_ov = p, ov
+                    best, best_ov, name = p, ov, f"photo:{photo}"
                 if ov >= cfg.min_overlap:
                     break
-            return _finish(best)
+            return _finish(best, name)
         best, best_ov = None, -1.0
         for _ in range(cfg.max_tries):
             s, i, j = (int(v) for v in self.candidates[int(rng.integers(len(self.candidates)))])
@@ -455,10 +457,13 @@ class LoftrPairs:
                  "H_0to1": np.zeros((3, 3)), "is_homography": False}
             ov = pair_overlap(p, cfg.coarse_stride)
             if ov > best_ov:
+                seq = self.views.sequences[s]
+                views = "-".join("wide" if w else "crop" for w in wide)
+                name = f"{seq.path.parent.name}/{seq.path.name}:{seq.names[i]}-{seq.names[j]}:{views}"
                 best, best_ov = p, ov
             if ov >= cfg.min_overlap:
                 break
-        return _finish(best)
+        return _finish(best, name)
 
     def load(self, indices: np.ndarray, seeds: np.ndarray) -> dict:
         """Pairs `indices` [n] stacked (leading axis n); images augmented with `default_rng(seeds[k])`, [n, 3]."""

@@ -47,7 +47,7 @@ def test_pairs_are_a_pure_function_of_seed_and_index(capture):
     kinds = set()
     for k in range(6):
         pa, pb = a.pair(k), b.pair(k)
-        assert tuple(pa) == PAIR_KEYS
+        assert tuple(pa) == (*PAIR_KEYS, "name") and pa["name"] == pb["name"]
         for key in PAIR_KEYS:
             np.testing.assert_array_equal(pa[key], pb[key])
         kinds.add(bool(pa["is_homography"]))
@@ -108,6 +108,20 @@ def test_object_centric_view_is_the_color_crop_with_scaled_intrinsics(capture):
                                project(seq.K_crop[3], seq.T_cam_obj[3], box) * r + (r - 1) / 2, atol=1e-9)
     np.testing.assert_allclose(view["image"], cv2.resize(crop, (S, S), interpolation=cv2.INTER_AREA) / 255.0,
                                atol=1e-6)
+
+
+def test_reference_crop_band_has_no_depth(capture):
+    """The reference's crop is black above/below a wide box (SPEC 4): no GT there, depth elsewhere."""
+    src = LoftrPairs([capture], dataclasses.replace(CFG, homography_prob=0.0), seed=0)
+    banded = 0
+    for i in range(16):
+        view = src.views.view(0, i, S, False, np.random.default_rng(0), src.config)
+        band = view["image"].max(1) == 0
+        inner = np.zeros(S, bool)
+        inner[np.nonzero(~band)[0][2:-2]] = True  # rows clear of the band's interpolated edge
+        assert (view["depth"][band] == 0).all() and (view["depth"][inner] > 0).mean() > 0.99
+        banded += band.any()
+    assert banded >= 3  # the check ran on crops that have a band
 
 
 def _checkerboard(h=300, w=400, cell=16):
