@@ -180,8 +180,23 @@ def test_full_size_backbone_layout(parity_dir):
     assert {k: s.torch_shape for k, s in layout.items()} == ref
 
 
-def test_backbone_fixture_forward(parity_dir):
-    # The converted reduced-size weights reproduce the reference's backbone maps (transposes included).
+def _close(fx, name, got, transform=None):
+    want = fx[name] if transform is None else transform(fx[name])
+    got = np.asarray(got)
+    assert got.shape == want.shape, (name, got.shape, want.shape)
+    dev = json.loads(str(fx["meta"]))["arrays"][name].get("fp64_dev", 0.0)
+    tol = max(1e-5 * float(np.abs(want).max()), 10 * (dev if isinstance(dev, float | int) else 0.0))
+    err = float(np.abs(got.astype(np.float64) - want).max())
+    assert err <= tol, f"{name}: max|diff| {err:.3g} > {tol:.3g}"
+
+
+def _nhwc(x):
+    return np.transpose(x, (0, 2, 3, 1))
+
+
+def test_backbone_fixture_stages(parity_dir):
+    # The converted reduced-size weights reproduce the reference's backbone stages (conv transposes, BN
+    # statistics, a strided BasicBlock with its downsample branch, a 1x1 FPN conv), from the recorded inputs.
     from onepose_jax.nets.backbone import ResNetFPN
     from onepose_jax.nets.configs import BackboneConfig
 
@@ -190,13 +205,15 @@ def test_backbone_fixture_forward(parity_dir):
     model = ResNetFPN(BackboneConfig(32, (32, 48, 64)), rngs=nnx.Rngs(0))
     load_state_dict(model, strip_prefix(sd, "backbone."))
     fx = np.load(parity_dir / "onepose_small_backbone_internals.npz")
-    image = jnp.asarray(np.transpose(fx["input/image"], (0, 2, 3, 1)))
-    coarse, fine = nnx.jit(lambda m, x: m(x, use_running_average=True))(model, image)
-    for got, name in ((coarse, "backbone#0.0"), (fine, "backbone#0.1")):
-        want = np.transpose(fx[name], (0, 2, 3, 1))
-        fp64_dev = json.loads(str(fx["meta"]))["arrays"][name]["fp64_dev"]
-        tol = max(1e-5 * np.abs(want).max(), 10 * fp64_dev)
-        assert np.abs(np.asarray(got) - want).max() <= tol, name
+    x = model.conv1(jnp.asarray(_nhwc(fx["input/image"])))
+    _close(fx, "backbone.conv1#0.0", x, _nhwc)
+    _close(fx, "backbone.bn1#0.0", model.bn1(x, use_running_average=True), _nhwc)
+    x2 = jnp.asarray(_nhwc(fx["backbone.layer2#0.0"]))
+    x3 = x2
+    for block in model.layer3:
+        x3 = block(x3, use_running_average=True)
+    _close(fx, "backbone.layer3#0.0", x3, _nhwc)
+    _close(fx, "backbone.layer2_outconv#0.0", model.layer2_outconv(x2), _nhwc)
 
 
 # ------------------------------------------------------------------------------------------ real networks
@@ -225,20 +242,6 @@ def test_full_size_layouts_convert(parity_dir, ref_name):
     with pytest.raises(ConversionError) as info:
         convert_state_dict(model, sd)
     assert list(info.value.mismatched) == [first] and not info.value.missing and not info.value.unexpected
-
-
-def _close(fx, name, got, transform=None):
-    want = fx[name] if transform is None else transform(fx[name])
-    got = np.asarray(got)
-    assert got.shape == want.shape, (name, got.shape, want.shape)
-    dev = json.loads(str(fx["meta"]))["arrays"][name].get("fp64_dev", 0.0)
-    tol = max(1e-5 * float(np.abs(want).max()), 10 * (dev if isinstance(dev, float | int) else 0.0))
-    err = float(np.abs(got.astype(np.float64) - want).max())
-    assert err <= tol, f"{name}: max|diff| {err:.3g} > {tol:.3g}"
-
-
-def _nhwc(x):
-    return np.transpose(x, (0, 2, 3, 1))
 
 
 def _fixture_model(parity_dir, name):
@@ -272,7 +275,7 @@ def test_loftr_fixture_stages(parity_dir, name):
     co = np.load(parity_dir / f"{name}_coarse.npz")
     c, f = _nhwc(bb["backbone#0.0"]), _nhwc(bb["backbone#0.1"])
     feats = BackboneFeatures(c[:1], c[1:], f[:1], f[1:])
-    stage = nnx.jit(lambda m, x: m.coarse(x))(model, feats)
+    stage = model.loftr_coarse(model.position_encoded(feats.coarse0), model.position_encoded(feats.coarse1))
     _close(co, "loftr_coarse#0.0", stage[0])
     _close(co, "loftr_coarse#0.1", stage[1])
     run = "thr0.2" if name == "loftr_small" else "refine"

@@ -5,6 +5,7 @@ import collections
 import io
 import os
 import pickle
+import tarfile
 import zipfile
 
 import ml_dtypes
@@ -195,8 +196,6 @@ def test_bad_files_name_the_file(tmp_path):
         zf.writestr("readme.txt", "x")
     with pytest.raises(TorchCheckpointError, match=r"other.zip: zip archive without"):
         read_state_dict(tmp_path / "other.zip")
-    import tarfile
-
     with tarfile.open(tmp_path / "old.tar", "w") as tf:
         tf.add(text, arcname="sys_info")
     with pytest.raises(TorchCheckpointError, match="old.tar: tar-format checkpoint of torch < 0.4"):
