@@ -69,7 +69,7 @@ def gather_windows(
     """The windows of selected coarse cells only, equal to `unfold_windows(feat, ...)[cell_ids]`.
 
     One element (vmap for batches). Args: feat `[H, W, C]`; cell_ids `[M]` int, `row * grid_w + col`, in
-    `[0, (H // stride) * grid_w)` (out-of-range ids are clamped by the gather); grid_w = W // stride.
+    `[0, (H // stride) * grid_w)` (ids outside are clamped to that range); grid_w = W // stride.
     Returns `[M, window * window, C]`.
     """
     _check_window(window, stride)
@@ -79,8 +79,10 @@ def gather_windows(
     if grid_w * stride != feat.shape[1]:
         raise ValueError(f"grid_w must equal W // stride = {feat.shape[1] // stride}, got {grid_w}")
     padded = _pad_hw(feat, window // 2)
-    row = (cell_ids // grid_w) * stride
-    col = (cell_ids % grid_w) * stride
+    # Clamp so that a padding id (e.g. -1 or L) reads a real window instead of wrapping around.
+    ids = jnp.clip(cell_ids, 0, (feat.shape[0] // stride) * grid_w - 1)
+    row = (ids // grid_w) * stride
+    col = (ids % grid_w) * stride
     offsets = jnp.arange(window)
     rows = row[:, None] + offsets[None, :]  # [M, window] in padded coordinates
     cols = col[:, None] + offsets[None, :]

@@ -185,3 +185,10 @@ def test_expectation_properties(seed, scale):
     assert np.all(out[:, 2] >= 0)
     for g in grads:
         assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_gather_windows_clamps_padding_ids():
+    feat = np.random.default_rng(0).standard_normal((8, 12, 2)).astype(np.float32)
+    full = np.asarray(unfold_windows(feat, 3, 4))
+    out = np.asarray(gather_windows(feat, jnp.array([-1, 6, 99], jnp.int32), 3, 3, 4))
+    np.testing.assert_array_equal(out, full[[0, 5, 5]])
