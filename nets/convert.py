@@ -104,6 +104,8 @@ def torch_layout(model: nnx.Module) -> dict[str, _Slot]:
         perm = _kernel_perm(len(shape)) if leaf == "kernel" else None
         torch_shape = shape if perm is None else tuple(shape[perm.index(i)] for i in range(len(shape)))
         key = ".".join([*map(str, path[:-1]), names[leaf]])
+        if key in layout:
+            raise ValueError(f"{type(model).__name__}: two leaves map to the torch key {key}")
         layout[key] = _Slot(tuple(path), torch_shape, perm, dtype, not isinstance(var, nnx.BatchStat))
     return layout
 
