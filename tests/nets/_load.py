@@ -56,6 +56,11 @@ def _load_by_rule(model: nnx.Module, sd: dict[str, np.ndarray]) -> None:
         raise ValueError("state_dict does not fit the model:\n" + "\n".join(problems))
 
 
+def build_loaded(cls, config, sd: dict[str, np.ndarray]) -> nnx.Module:
+    """`cls(config)` built abstractly (no random init: it is overwritten anyway) with `sd` loaded into it."""
+    return load_into(nnx.eval_shape(lambda: cls(config, rngs=nnx.Rngs(0))), sd)
+
+
 def load_into(model: nnx.Module, sd: dict[str, np.ndarray]) -> nnx.Module:
     """Load `sd` (torch names and layouts) into `model` in place and return it."""
     try:
@@ -102,3 +107,25 @@ class Fixture:
 def nchw_to_nhwc(x: np.ndarray) -> np.ndarray:
     """[B, C, H, W] -> [B, H, W, C]."""
     return np.transpose(x, (0, 2, 3, 1))
+
+
+def numpy_init(cls, config, seed: int = 0) -> nnx.Module:
+    """`cls(config)` with seeded numpy weights (kernels N(0, 1/fan_in), norms 1/0, BN stats 0/1).
+
+    Much cheaper in tests than the JAX initialisers, which compile one small program per parameter shape.
+    """
+    model = nnx.eval_shape(lambda: cls(config, rngs=nnx.Rngs(0)))
+    rng = np.random.default_rng(seed)
+    for path, var in nnx.iter_graph(model):
+        if not isinstance(var, (nnx.Param, nnx.BatchStat)):
+            continue
+        shape = var.get_value().shape
+        name = path[-1]
+        if name == "kernel":
+            value = rng.standard_normal(shape) / np.sqrt(np.prod(shape[:-1]))
+        elif name in ("scale", "var"):
+            value = np.ones(shape)
+        else:
+            value = np.zeros(shape)
+        var.set_value(jnp.asarray(value, jnp.float32))
+    return model

@@ -8,7 +8,7 @@ from flax import nnx
 from onepose_jax.nets.backbone import ResNetFPN, upsample2x_align_corners
 from onepose_jax.nets.configs import BackboneConfig
 
-from ._load import Fixture, fixture_config, fixture_state_dict, load_into, nchw_to_nhwc
+from ._load import Fixture, build_loaded, fixture_config, fixture_state_dict, nchw_to_nhwc, numpy_init
 
 SMALL = BackboneConfig(8, (8, 12, 16))
 
@@ -17,8 +17,7 @@ def _backbone_from_fixture(parity_dir, name: str, cfg_path) -> ResNetFPN:
     sd = fixture_state_dict(parity_dir / f"{name}_weights.npz")
     sd = {k[len("backbone."):]: v for k, v in sd.items() if k.startswith("backbone.")}
     rf = cfg_path(fixture_config(parity_dir / f"{name}_weights.npz"))
-    model = ResNetFPN(BackboneConfig(rf["initial_dim"], tuple(rf["block_dims"])), rngs=nnx.Rngs(0))
-    return load_into(model, sd)
+    return build_loaded(ResNetFPN, BackboneConfig(rf["initial_dim"], tuple(rf["block_dims"])), sd)
 
 
 def _onepose_rf(cfg):
@@ -30,8 +29,8 @@ def _loftr_rf(cfg):
 
 
 def test_shapes_and_nonsquare():
-    model = ResNetFPN(SMALL, rngs=nnx.Rngs(0))
-    coarse, fine = model(jnp.zeros((2, 40, 64, 1)))
+    model = numpy_init(ResNetFPN, SMALL)
+    coarse, fine = nnx.jit(lambda m, x: m(x))(model, jnp.zeros((2, 40, 64, 1)))
     assert coarse.shape == (2, 5, 8, 16)
     assert fine.shape == (2, 20, 32, 8)
 
@@ -41,7 +40,7 @@ def test_shapes_and_nonsquare():
     [((40, 64, 1), "rank"), ((1, 40, 64, 3), "1 channel"), ((1, 44, 64, 1), "multiples of 8"), ((1, 40, 60, 1), "multiples of 8")],
 )
 def test_bad_images_raise(shape, words):
-    model = ResNetFPN(SMALL, rngs=nnx.Rngs(0))
+    model = nnx.eval_shape(lambda: ResNetFPN(SMALL, rngs=nnx.Rngs(0)))  # the check runs before any compute
     with pytest.raises(ValueError, match=words):
         model(jnp.zeros(shape))
 
@@ -70,14 +69,27 @@ def test_upsample_matches_closed_form():
 
 
 def test_training_mode_uses_batch_statistics():
-    model = ResNetFPN(SMALL, rngs=nnx.Rngs(0))
-    x = jax.random.uniform(jax.random.key(1), (2, 16, 16, 1))
+    model = numpy_init(ResNetFPN, SMALL)
+    x = jax.random.uniform(jax.random.key(1), (2, 16, 24, 1))
+    eval_run = nnx.jit(lambda m, x: m.internals(x))
+    train_run = nnx.jit(lambda m, x: m.internals(x, use_running_average=False))
     mean_before = np.asarray(model.bn1.mean.get_value()).copy()
-    eval_out = model(x)[0]
+    ev = eval_run(model, x)
     np.testing.assert_array_equal(np.asarray(model.bn1.mean.get_value()), mean_before)
-    train_out = model(x, use_running_average=False)[0]
-    assert not np.allclose(np.asarray(eval_out), np.asarray(train_out))
-    assert not np.allclose(np.asarray(model.bn1.mean.get_value()), mean_before)  # running stats were updated
+    tr = train_run(model, x)
+    # bn1 in training mode normalises conv1 by its batch statistics (biased variance), scale 1, bias 0
+    c = np.asarray(tr["conv1"], np.float64)
+    ref = (c - c.mean((0, 1, 2))) / np.sqrt(c.var((0, 1, 2)) + 1e-5)
+    np.testing.assert_allclose(np.asarray(tr["bn1"]), ref, atol=1e-4)
+    assert not np.allclose(np.asarray(ev["bn1"]), np.asarray(tr["bn1"]))
+    # running mean updated with torch's momentum 0.1
+    np.testing.assert_allclose(np.asarray(model.bn1.mean.get_value()), 0.9 * mean_before + 0.1 * c.mean((0, 1, 2)),
+                               atol=1e-5)
+    # model.train() switches every BatchNorm to batch statistics, model.eval() back
+    model.train()
+    np.testing.assert_allclose(np.asarray(eval_run(model, x)["bn1"]), ref, atol=1e-4)
+    model.eval()
+    assert model.bn1.use_running_average and model.layer2[0].downsample[1].use_running_average
 
 
 @pytest.mark.parametrize("name, rf", [("onepose_small", _onepose_rf), ("loftr_small", _loftr_rf), ("sfmloftr_small", _loftr_rf)])

@@ -1,0 +1,244 @@
+"""LoFTR parity with the torch fixtures: loftr_small (outdoor, fixed PE) and sfmloftr_small (SfM, buggy PE).
+
+Every stage is chained from our own outputs (backbone -> PE -> transformer -> conf -> matches -> fine), and
+each is compared with the reference's recorded value at the README tolerance; match sets must be identical.
+Sizes come from the fixtures' configs and weights, never from the test.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+from onepose_jax.nets.configs import loftr_config_from_reference
+from onepose_jax.nets.loftr import LoFTR
+
+from ._load import Fixture, build_loaded, fixture_config, fixture_state_dict, nchw_to_nhwc, numpy_init
+
+KPT_TOL_PX = 1e-3
+
+
+def build(parity_dir, name: str) -> LoFTR:
+    weights = parity_dir / f"{name}_weights.npz"
+    cfg = loftr_config_from_reference(fixture_config(weights))
+    return build_loaded(LoFTR, cfg, fixture_state_dict(weights))
+
+
+# thr is passed as an array, so one compiled forward serves every threshold
+forward = nnx.jit(LoFTR.__call__)
+forward_coarse_only = nnx.jit(LoFTR.match_coarse_only)
+
+
+def images(bb: Fixture):
+    return jnp.asarray(nchw_to_nhwc(bb["input/image0"])), jnp.asarray(nchw_to_nhwc(bb["input/image1"]))
+
+
+def check_conf(ours, ref):
+    """Confidence criterion of the README's recomputation check: |d| <= 1e-5 + 5e-5 * conf."""
+    ours, ref = np.asarray(ours, np.float64), np.asarray(ref, np.float64)
+    assert ours.shape == ref.shape
+    excess = np.abs(ours - ref) - (1e-5 + 5e-5 * np.abs(ref))
+    assert excess.max() <= 0, f"conf off by up to {np.abs(ours - ref).max():.3g}"
+
+
+def check_match_set(m, fx: Fixture, run: str, row_key: str = "i_ids", col_key: str = "j_ids"):
+    """Valid rows of our fixed-size matches equal the reference's (ids exact, same order)."""
+    valid = np.asarray(m.valid[0])
+    n_ref = fx[f"{run}/data/{row_key}"].shape[0]
+    assert int(m.num[0]) == n_ref and valid.sum() == n_ref
+    assert valid[:n_ref].all(), "valid rows must come first"
+    np.testing.assert_array_equal(np.asarray(m.i_ids[0])[:n_ref], fx[f"{run}/data/{row_key}"])
+    np.testing.assert_array_equal(np.asarray(m.j_ids[0])[:n_ref], fx[f"{run}/data/{col_key}"])
+    return n_ref
+
+
+@pytest.fixture(scope="module")
+def loftr_run(parity_dir):
+    model = build(parity_dir, "loftr_small")
+    bb = Fixture(parity_dir / "loftr_small_backbone.npz")
+
+    @nnx.jit
+    def stages(m, im0, im1):
+        feats = m.features(im0, im1)
+        f0, f1 = m.position_encoded(feats.coarse0), m.position_encoded(feats.coarse1)
+        return feats, f0, m.loftr_coarse.per_layer(f0, f1), m.coarse(feats)
+
+    im0, im1 = images(bb)
+    return model, bb, im0, im1, stages(model, im0, im1)
+
+
+def test_loftr_backbone_and_pe(loftr_run):
+    model, bb, _, _, (feats, pe0, _, _) = loftr_run
+    bb.check("backbone#0.0", np.concatenate([feats.coarse0, feats.coarse1]), nchw_to_nhwc)
+    bb.check("backbone#0.1", np.concatenate([feats.fine0, feats.fine1]), nchw_to_nhwc)
+    pe = np.asarray(pe0[0]) - np.asarray(feats.coarse0[0]).reshape(pe0.shape[1:])
+    ref = nchw_to_nhwc(bb["buffer/pe"])[0].reshape(pe.shape)
+    np.testing.assert_allclose(pe, ref, atol=1e-5 * 40)  # PE added to maps of magnitude <~40
+
+
+def test_loftr_coarse_transformer_per_layer(parity_dir, loftr_run):
+    *_, (_, _, layers, stage) = loftr_run
+    co = Fixture(parity_dir / "loftr_small_coarse.npz")
+    n = len(layers.feat0)
+    for k in range(n - 1):  # the last layer's outputs are stored as loftr_coarse#0.*
+        co.check(f"loftr_coarse.layers.{k}#0.0", layers.feat0[k])
+        co.check(f"loftr_coarse.layers.{k}#1.0", layers.feat1[k])
+    co.check("loftr_coarse#0.0", stage.feat_c0)
+    co.check("loftr_coarse#0.1", stage.feat_c1)
+
+
+def test_loftr_conf_matrix(parity_dir, loftr_run):
+    *_, (_, _, _, stage) = loftr_run
+    check_conf(stage.conf_matrix, Fixture(parity_dir / "loftr_small_match.npz")["data/conf_matrix"])
+
+
+@pytest.mark.parametrize("thr", [0.2, 0.0])
+def test_loftr_matches_and_fine(parity_dir, loftr_run, thr):
+    model, _, im0, im1, (feats, _, _, stage) = loftr_run
+    fx = Fixture(parity_dir / "loftr_small_match.npz")
+    run = f"thr{thr:g}"
+    out = forward(model, im0, im1, thr=jnp.float32(thr))
+    n = check_match_set(out, fx, run)
+    fx.check(f"{run}/data/mconf", out.mconf[0, :n])
+    np.testing.assert_array_equal(np.asarray(out.mkpts0_c[0, :n]), fx[f"{run}/data/mkpts0_c"])
+    np.testing.assert_array_equal(np.asarray(out.mkpts1_c[0, :n]), fx[f"{run}/data/mkpts1_c"])
+    np.testing.assert_array_equal(np.asarray(out.mkpts0_f[0, :n]), fx[f"{run}/data/mkpts0_f"])
+    fx.check(f"{run}/data/expec_f", out.expec_f[0, :n])
+    err = np.abs(np.asarray(out.mkpts1_f[0, :n]) - fx[f"{run}/data/mkpts1_f"]).max()
+    assert err <= KPT_TOL_PX, f"mkpts1_f off by {err} px"
+    assert not np.asarray(out.valid[0, n:]).any() and not np.asarray(out.mkpts1_f[0, n:]).any()
+
+    # fine internals at our (identical) matches
+    down, (win0, win1), layers = fine_internals(model, feats, stage, out.i_ids[:, :n], out.j_ids[:, :n])
+    fx.check(f"{run}/fine_preprocess.down_proj#0.0", down)
+    fx.check(f"{run}/fine_preprocess#0.0", win0[0])
+    fx.check(f"{run}/fine_preprocess#0.1", win1[0])
+    fx.check(f"{run}/loftr_fine.layers.0#0.0", layers.feat0[0][0])
+    fx.check(f"{run}/loftr_fine.layers.0#1.0", layers.feat1[0][0])
+    fx.check(f"{run}/loftr_fine#0.0", layers.feat0[-1][0])
+    fx.check(f"{run}/loftr_fine#0.1", layers.feat1[-1][0])
+
+
+@nnx.jit
+def fine_internals(m, feats, stage, ids0, ids1):
+    """down_proj outputs [2M, Cf] (image0 rows then image1), merged windows, fine transformer per layer."""
+    fp = m.fine_preprocess
+    down = jnp.concatenate([fp.down_proj(stage.feat_c0[0, ids0[0]]), fp.down_proj(stage.feat_c1[0, ids1[0]])])
+    w0, w1 = feats.coarse0.shape[2], feats.coarse1.shape[2]
+    wins = fp(feats.fine0, feats.fine1, ids0, ids1, w0, w1, stage.feat_c0, stage.feat_c1)
+    return down, wins, m.loftr_fine.per_layer(*wins)
+
+
+# -- OnePose++ SfM LoFTR ------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sfm_model(parity_dir):
+    return build(parity_dir, "sfmloftr_small"), Fixture(parity_dir / "sfmloftr_small_backbone.npz")
+
+
+def test_sfm_coarse_transformer_and_conf(parity_dir, sfm_model):
+    model, bb = sfm_model
+    feats, stage = nnx.jit(lambda m, a, b: (m.features(a, b), m.coarse(m.features(a, b))))(model, *images(bb))
+    bb.check("backbone#0.0", np.concatenate([feats.coarse0, feats.coarse1]), nchw_to_nhwc)
+    bb.check("backbone#0.1", np.concatenate([feats.fine0, feats.fine1]), nchw_to_nhwc)
+    co = Fixture(parity_dir / "sfmloftr_small_coarse.npz")
+    co.check("loftr_coarse#0.0", stage.feat_c0)
+    co.check("loftr_coarse#0.1", stage.feat_c1)
+    check_conf(stage.conf_matrix, Fixture(parity_dir / "sfmloftr_small_match.npz")["data/conf_matrix"])
+
+
+@pytest.mark.parametrize("thr", [0.2, 0.0])
+def test_sfm_coarse_only(parity_dir, sfm_model, thr):
+    model, bb = sfm_model
+    fx = Fixture(parity_dir / "sfmloftr_small_match.npz")
+    run = f"coarse_thr{thr:g}"
+    out = forward_coarse_only(model, *images(bb), thr=jnp.float32(thr))
+    n = check_match_set(out, fx, run)
+    fx.check(f"{run}/data/mconf", out.mconf[0, :n])
+    np.testing.assert_array_equal(np.asarray(out.mkpts0_c[0, :n]), fx[f"{run}/data/mkpts0_c"])
+    np.testing.assert_array_equal(np.asarray(out.mkpts1_c[0, :n]), fx[f"{run}/data/mkpts1_c"])
+
+
+def test_sfm_refine_mode(parity_dir, sfm_model):
+    model, bb = sfm_model
+    fx = Fixture(parity_dir / "sfmloftr_small_refine.npz")
+    im0, im1 = images(bb)
+    k0 = jnp.asarray(fx["refine/input/mkpts0_c"])[None]
+    k1 = jnp.asarray(fx["refine/input/mkpts1_c"])[None]
+
+    @nnx.jit
+    def run(m, im0, im1, k0, k1):
+        out = m.refine(im0, im1, k0, k1)
+        feats = m.features(im0, im1)
+        w = feats.coarse0.shape[2]
+        wins = m.fine_preprocess(feats.fine0, feats.fine1, out.i_ids, out.j_ids, w, w)
+        return out, wins, m.loftr_fine(*wins)
+
+    out, (win0, win1), (t0, t1) = run(model, im0, im1, k0, k1)
+    for ours, key in ((out.mkpts0_c, "mkpts0_c"), (out.mkpts1_c, "mkpts1_c"), (out.mkpts0_f, "mkpts0_f"),
+                      (out.i_ids, "i_ids"), (out.j_ids, "j_ids")):
+        np.testing.assert_array_equal(np.asarray(ours[0]), fx[f"refine/data/{key}"], err_msg=key)
+    fx.check("refine/data/expec_f", out.expec_f[0])
+    err = np.abs(np.asarray(out.mkpts1_f[0]) - fx["refine/data/mkpts1_f"]).max()
+    assert err <= KPT_TOL_PX, f"mkpts1_f off by {err} px"
+    # sampled backbone features: relative tolerance 1e-4 of the feature magnitude
+    for ours, key in ((out.feat_coarse0, "feat_coarse_b_0"), (out.feat_coarse1, "feat_coarse_b_1"),
+                      (out.feat_fine0, "feat_ext0"), (out.feat_fine1, "feat_ext1")):
+        ref = fx[f"refine/data/{key}"]
+        err = np.abs(np.asarray(ours[0]) - ref).max()
+        assert err <= 1e-4 * np.abs(ref).max(), f"{key}: max|diff| {err}"
+    fx.check("refine/fine_preprocess#0.0", win0[0])
+    fx.check("refine/fine_preprocess#0.1", win1[0])
+    fx.check("refine/loftr_fine#0.0", t0[0])
+    fx.check("refine/loftr_fine#0.1", t1[0])
+
+
+# -- input checks -----------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    from onepose_jax.nets.configs import LOFTR_SFM_TINY
+
+    return nnx.eval_shape(lambda: LoFTR(LOFTR_SFM_TINY, rngs=nnx.Rngs(0)))
+
+
+@pytest.mark.parametrize(
+    "shape0, shape1, words",
+    [
+        ((64, 64, 1), (1, 64, 64, 1), "rank"),
+        ((1, 64, 64, 3), (1, 64, 64, 1), "1 channel"),
+        ((1, 64, 60, 1), (1, 64, 64, 1), "multiples of 8"),
+        ((1, 64, 64, 1), (2, 64, 64, 1), "batch sizes differ"),
+    ],
+)
+def test_bad_images_raise(tiny, shape0, shape1, words):
+    with pytest.raises(ValueError, match=words):
+        tiny.match_coarse_only(jnp.zeros(shape0), jnp.zeros(shape1))
+
+
+def test_bad_refine_inputs_raise(tiny):
+    im = jnp.zeros((1, 64, 64, 1))
+    with pytest.raises(ValueError, match="mkpts0_c"):
+        tiny.refine(im, im, jnp.zeros((5, 2)), jnp.zeros((1, 5, 2)))
+    with pytest.raises(ValueError, match="shapes differ"):
+        tiny.refine(im, im, jnp.zeros((1, 5, 2)), jnp.zeros((1, 4, 2)))
+    with pytest.raises(ValueError, match="scale0_xy"):
+        tiny.match_coarse_only(im, im, scale0_xy=jnp.ones((2, 2)))
+
+
+def test_different_image_sizes_and_scale():
+    from onepose_jax.nets.configs import LOFTR_SFM_TINY
+
+    tiny = numpy_init(LoFTR, LOFTR_SFM_TINY)
+    # image0 and image1 of different sizes run through separate backbone passes; scales multiply keypoints
+    im0 = jax.random.uniform(jax.random.key(0), (1, 64, 96, 1))
+    im1 = jax.random.uniform(jax.random.key(1), (1, 80, 64, 1))
+    a = forward_coarse_only(tiny, im0, im1, thr=jnp.float32(0), scale0_xy=jnp.ones((1, 2)))
+    assert a.conf_matrix.shape == (1, 8 * 12, 10 * 8)
+    b = forward_coarse_only(tiny, im0, im1, thr=jnp.float32(0), scale0_xy=jnp.asarray([[2.0, 3.0]]))
+    n = int(a.num[0])
+    assert n > 0
+    np.testing.assert_array_equal(np.asarray(b.mkpts0_c[0, :n]), np.asarray(a.mkpts0_c[0, :n]) * [2.0, 3.0])
+    np.testing.assert_array_equal(np.asarray(b.mkpts1_c), np.asarray(a.mkpts1_c))
