@@ -299,7 +299,7 @@ def _finish(pair: dict, name: str) -> dict:
 # ----------------------------------------------------------------------------------------- rendered pairs
 
 
-@functools.lru_cache(maxsize=128)
+@functools.lru_cache(maxsize=256)  # decoded frames: PNG decoding dominates load time
 def _read_gray(path: str) -> np.ndarray:
     img = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
     if img is None:
@@ -308,7 +308,7 @@ def _read_gray(path: str) -> np.ndarray:
     return img
 
 
-@functools.lru_cache(maxsize=128)
+@functools.lru_cache(maxsize=256)  # decoded frames: PNG decoding dominates load time
 def _read_depth(path: str) -> np.ndarray:
     d = cv2.imread(path, cv2.IMREAD_UNCHANGED)
     if d is None or d.dtype != np.uint16 or d.ndim != 2:
