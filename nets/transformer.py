@@ -59,7 +59,7 @@ class LoFTREncoderLayer(nnx.Module):
 
 
 class LayerOutputs(NamedTuple):
-    """Per-layer outputs of both streams: feat0 / feat1 [n_layers, *B, L, d] / [n_layers, *B, S, d]."""
+    """Per-layer outputs of both streams: lists (one entry per layer) of feat0 [*B, L, d] / feat1 [*B, S, d]."""
 
     feat0: list
     feat1: list

@@ -194,6 +194,54 @@ def test_sfm_refine_mode(parity_dir, sfm_model):
     fx.check("refine/loftr_fine#0.1", t1[0])
 
 
+# -- encoder layer: full attention against numpy, masked sources ---------------------------------------------
+
+
+def _layer_numpy(layer, x, src):
+    """LoFTR encoder layer with softmax attention, written directly in float64 numpy (SPEC 1.6)."""
+    flat = nnx.to_flat_state(nnx.state(layer, nnx.Param))
+    p = {".".join(map(str, path)): np.asarray(v.get_value(), np.float64) for path, v in flat}
+    h = layer.nhead
+    d = x.shape[-1] // h
+
+    def ln(y, pre):
+        mu, var = y.mean(-1, keepdims=True), y.var(-1, keepdims=True)
+        return (y - mu) / np.sqrt(var + 1e-5) * p[f"{pre}.scale"] + p[f"{pre}.bias"]
+
+    q = (x @ p["q_proj.kernel"]).reshape(*x.shape[:-1], h, d)
+    k = (src @ p["k_proj.kernel"]).reshape(*src.shape[:-1], h, d)
+    v = (src @ p["v_proj.kernel"]).reshape(*src.shape[:-1], h, d)
+    logits = np.einsum("blhd,bshd->bhls", q, k) / np.sqrt(d)
+    a = np.exp(logits - logits.max(-1, keepdims=True))
+    a /= a.sum(-1, keepdims=True)
+    msg = np.einsum("bhls,bshd->blhd", a, v).reshape(x.shape)
+    msg = ln(msg @ p["merge.kernel"], "norm1")
+    msg = np.maximum(np.concatenate([x, msg], -1) @ p["mlp.0.kernel"], 0) @ p["mlp.2.kernel"]
+    return x + ln(msg, "norm2")
+
+
+def test_full_attention_layer_matches_numpy():
+    from onepose_jax.nets.transformer import LoFTREncoderLayer
+
+    layer = LoFTREncoderLayer(16, 4, "full", rngs=nnx.Rngs(0))
+    rng = np.random.default_rng(0)
+    x, src = rng.standard_normal((2, 7, 16)), rng.standard_normal((2, 5, 16))
+    ours = layer(jnp.asarray(x, jnp.float32), jnp.asarray(src, jnp.float32))
+    np.testing.assert_allclose(np.asarray(ours), _layer_numpy(layer, x, src), atol=1e-5)
+
+
+@pytest.mark.parametrize("attention", ["linear", "full"])
+def test_masked_source_tokens_are_ignored(attention):
+    from onepose_jax.nets.transformer import LoFTREncoderLayer
+
+    layer = LoFTREncoderLayer(16, 4, attention, rngs=nnx.Rngs(1))
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.standard_normal((1, 6, 16)), jnp.float32)
+    src = jnp.asarray(rng.standard_normal((1, 9, 16)), jnp.float32)
+    mask = jnp.asarray([[True] * 6 + [False] * 3])
+    np.testing.assert_allclose(np.asarray(layer(x, src, None, mask)), np.asarray(layer(x, src[:, :6])), atol=1e-5)
+
+
 # -- input checks -----------------------------------------------------------------------------------------
 
 
