@@ -7,7 +7,10 @@ SfM LoFTR: window 9, no coarse concat, buggy PE) and `MATCHER` (the OnePose++ 2D
 backbone 32 / (32, 64, 96) (about 1/4 of the reference channels, so the 1/2-resolution FPN convs that
 dominate the cost shrink ~16x), coarse d_model 96 with 4 heads of 24, fine d_model 32 with 4 heads of 8,
 4 coarse layers instead of 8 / 6. A 256x256 image gives a 32x32 coarse grid (1024 tokens) and a
-128x128 fine map.
+128x128 fine map. About 1.08M / 1.09M parameters (vs 11.5M / 10.2M). Measured on the shared 2-core CPU
+under load (load average ~13): one jitted forward+backward with batch-statistics BatchNorm takes 2.5 s for
+a 256x256 LoFTR_SFM_TINY pair with 128 fine matches and 0.9 s for MATCHER_TINY (256x256 query, 1024 points,
+128 fine matches); compile 60-70 s once.
 """
 
 from __future__ import annotations

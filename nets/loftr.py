@@ -258,6 +258,7 @@ class LoFTR(nnx.Module):
         Args: image0 (reference view), image1 [B, H, W, 1]; mkpts0_c, mkpts1_c [B, M, 2] (x, y) pixels (COLMAP
         pixel-centre convention as the SfM feeds them). The coarse transformer is skipped; points are clipped to
         x in [0, W-2], y in [0, H-2]; cells = round-half-to-even(y/8) * Wc + round(x/8); only image1 moves.
+        Rows are independent, so callers pad M to a fixed size (any points) and ignore the padded rows.
         """
         if self.config.fine_concat_coarse_feat:
             raise ValueError("refine mode needs fine_concat_coarse_feat=False (the SfM LoFTR config, e.g. LOFTR_SFM)")
