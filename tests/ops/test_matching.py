@@ -125,9 +125,10 @@ def test_matches_match_torch_random(l, s):  # noqa: E741
     conf = np.asarray(dual_softmax(similarity(f0, f1, 0.1)))
     valid0 = rng.random((1, l)) < 0.8
     valid1 = rng.random((1, s)) < 0.8
+    fn = jax.jit(lambda c, t: extract_matches(mutual_nearest(c, t, valid0, valid1)[0], c[0], 8))
     for thr in (0.0, 0.05, 0.3):
         i_ref, j_ref, c_ref = _torch_matches(conf, thr, valid0, valid1)
-        m = extract_matches(mutual_nearest(conf, thr, valid0, valid1)[0], conf[0], 8)
+        m = fn(conf, thr)
         k = min(len(i_ref), 8)
         assert int(m.num) == len(i_ref)
         np.testing.assert_array_equal(np.asarray(m.i_ids[:k]), i_ref[:k])
