@@ -129,3 +129,26 @@ def numpy_init(cls, config, seed: int = 0) -> nnx.Module:
             value = np.zeros(shape)
         var.set_value(jnp.asarray(value, jnp.float32))
     return model
+
+
+# Keypoint tolerance of the parity tests (brief / parity README: fine keypoints to 1e-3 px).
+KPT_TOL_PX = 1e-3
+
+
+def check_conf(ours, ref):
+    """Confidence criterion of the README's recomputation check: |d| <= 1e-5 + 5e-5 * conf."""
+    ours, ref = np.asarray(ours, np.float64), np.asarray(ref, np.float64)
+    assert ours.shape == ref.shape
+    excess = np.abs(ours - ref) - (1e-5 + 5e-5 * np.abs(ref))
+    assert excess.max() <= 0, f"conf off by up to {np.abs(ours - ref).max():.3g}"
+
+
+def check_match_set(m, fx: Fixture, run: str, row_key: str = "i_ids", col_key: str = "j_ids"):
+    """Valid rows of our fixed-size matches equal the reference's (ids exact, same order)."""
+    valid = np.asarray(m.valid[0])
+    n_ref = fx[f"{run}/data/{row_key}"].shape[0]
+    assert int(m.num[0]) == n_ref and valid.sum() == n_ref
+    assert valid[:n_ref].all(), "valid rows must come first"
+    np.testing.assert_array_equal(np.asarray(m.i_ids[0])[:n_ref], fx[f"{run}/data/{row_key}"])
+    np.testing.assert_array_equal(np.asarray(m.j_ids[0])[:n_ref], fx[f"{run}/data/{col_key}"])
+    return n_ref

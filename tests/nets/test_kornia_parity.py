@@ -14,8 +14,7 @@ from flax import nnx
 from onepose_jax.nets.configs import loftr_config_from_reference
 from onepose_jax.nets.loftr import LoFTR
 
-from ._load import build_loaded
-from .test_loftr_parity import KPT_TOL_PX, check_conf
+from ._load import KPT_TOL_PX, build_loaded, check_conf
 
 torch = pytest.importorskip("torch")
 kornia_loftr = pytest.importorskip("kornia.feature.loftr.loftr")

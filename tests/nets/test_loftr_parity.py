@@ -13,9 +13,17 @@ from flax import nnx
 from onepose_jax.nets.configs import loftr_config_from_reference
 from onepose_jax.nets.loftr import LoFTR
 
-from ._load import Fixture, build_loaded, fixture_config, fixture_state_dict, nchw_to_nhwc, numpy_init
-
-KPT_TOL_PX = 1e-3
+from ._load import (
+    KPT_TOL_PX,
+    Fixture,
+    build_loaded,
+    check_conf,
+    check_match_set,
+    fixture_config,
+    fixture_state_dict,
+    nchw_to_nhwc,
+    numpy_init,
+)
 
 
 def build(parity_dir, name: str) -> LoFTR:
@@ -31,25 +39,6 @@ forward_coarse_only = nnx.jit(LoFTR.match_coarse_only)
 
 def images(bb: Fixture):
     return jnp.asarray(nchw_to_nhwc(bb["input/image0"])), jnp.asarray(nchw_to_nhwc(bb["input/image1"]))
-
-
-def check_conf(ours, ref):
-    """Confidence criterion of the README's recomputation check: |d| <= 1e-5 + 5e-5 * conf."""
-    ours, ref = np.asarray(ours, np.float64), np.asarray(ref, np.float64)
-    assert ours.shape == ref.shape
-    excess = np.abs(ours - ref) - (1e-5 + 5e-5 * np.abs(ref))
-    assert excess.max() <= 0, f"conf off by up to {np.abs(ours - ref).max():.3g}"
-
-
-def check_match_set(m, fx: Fixture, run: str, row_key: str = "i_ids", col_key: str = "j_ids"):
-    """Valid rows of our fixed-size matches equal the reference's (ids exact, same order)."""
-    valid = np.asarray(m.valid[0])
-    n_ref = fx[f"{run}/data/{row_key}"].shape[0]
-    assert int(m.num[0]) == n_ref and valid.sum() == n_ref
-    assert valid[:n_ref].all(), "valid rows must come first"
-    np.testing.assert_array_equal(np.asarray(m.i_ids[0])[:n_ref], fx[f"{run}/data/{row_key}"])
-    np.testing.assert_array_equal(np.asarray(m.j_ids[0])[:n_ref], fx[f"{run}/data/{col_key}"])
-    return n_ref
 
 
 @pytest.fixture(scope="module")

@@ -9,8 +9,16 @@ from onepose_jax.nets.matcher import OnePosePlusMatcher, pad_points, point_bucke
 from onepose_jax.ops.encoding import normalize_keypoints_3d, sine_position_encoding
 from onepose_jax.ops.fine import gather_windows
 
-from ._load import Fixture, build_loaded, fixture_config, fixture_state_dict, nchw_to_nhwc
-from .test_loftr_parity import KPT_TOL_PX, check_conf, check_match_set
+from ._load import (
+    KPT_TOL_PX,
+    Fixture,
+    build_loaded,
+    check_conf,
+    check_match_set,
+    fixture_config,
+    fixture_state_dict,
+    nchw_to_nhwc,
+)
 
 
 def _inputs(bb: Fixture):
