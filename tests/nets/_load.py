@@ -35,6 +35,24 @@ def _to_ours(name: str, value: np.ndarray) -> np.ndarray:
     return value
 
 
+def _torch_shape(name: str, shape: tuple) -> tuple:
+    if name == "kernel" and len(shape) == 4:
+        return (shape[3], shape[2], shape[0], shape[1])  # HWIO -> OIHW
+    if name == "kernel" and len(shape) == 2:
+        return (shape[1], shape[0])
+    return tuple(shape)
+
+
+def torch_layout(model: nnx.Module) -> dict[str, tuple]:
+    """{torch key: torch shape} of a model by the naming rule (works on an `nnx.eval_shape` model)."""
+    out = {}
+    for path, var in nnx.iter_graph(model):
+        if isinstance(var, (nnx.Param, nnx.BatchStat)):
+            key = ".".join(str(p) for p in path[:-1] + (_RENAME.get(path[-1], path[-1]),))
+            out[key] = _torch_shape(path[-1], var.get_value().shape)
+    return out
+
+
 def _load_by_rule(model: nnx.Module, sd: dict[str, np.ndarray]) -> None:
     sd = {k.removeprefix("matcher."): v for k, v in sd.items() if not k.endswith("num_batches_tracked")}
     seen, problems = set(), []

@@ -172,3 +172,23 @@ def test_bad_inputs_raise(change, words):
     model = nnx.eval_shape(lambda: OnePosePlusMatcher(MATCHER_TINY, rngs=nnx.Rngs(0)))  # checks run before compute
     with pytest.raises(ValueError, match=words):
         model(**dict(_tiny_inputs(), **change))
+
+
+@pytest.mark.parametrize(
+    "kind, preset",
+    [("OnePosePlus_model", "MATCHER"), ("LoFTR_outdoor", "LOFTR_OUTDOOR"), ("LoFTR_for_OnePose_Plus", "LOFTR_SFM")],
+)
+def test_reference_presets_have_the_checkpoint_layout(parity_dir, kind, preset):
+    """Our full-size presets give exactly the torch key set and shapes of the released checkpoints."""
+    import json
+
+    from onepose_jax.nets import configs
+    from onepose_jax.nets.loftr import LoFTR
+
+    from ._load import torch_layout
+
+    ref = json.loads((parity_dir / "keys_default.json").read_text())["models"][kind]["keys"]
+    ref = {k: tuple(v) for k, v in ref.items() if not k.endswith("num_batches_tracked")}
+    cls = OnePosePlusMatcher if kind == "OnePosePlus_model" else LoFTR
+    model = nnx.eval_shape(lambda: cls(getattr(configs, preset), rngs=nnx.Rngs(0)))
+    assert torch_layout(model) == ref
