@@ -1,0 +1,104 @@
+"""Smoke test of the speed-benchmark harness at tiny sizes: ours and torch agree, the records are complete.
+
+No assertion on speed (DESIGN "Speed and memory": measure in benchmarks, never in timed tests). The matcher
+case needs a checkout of zju3dv/OnePose_Plus_Plus (model code), found at $ONEPOSE_REFERENCE_REPO or /tmp/opp;
+it is skipped where none is present. The cases need the parity extra (torch, kornia, einops).
+"""
+
+import copy
+import json
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+from onepose_jax.eval import bench_flops
+from onepose_jax.eval.bench import BenchSettings, markdown_table, run_case
+from onepose_jax.eval.bench_cases import loftr_case, matcher_case
+from onepose_jax.nets.backbone import ResNetFPN
+from onepose_jax.nets.configs import LOFTR_OUTDOOR, MATCHER, BackboneConfig
+
+REFERENCE_REPO = Path(os.environ.get("ONEPOSE_REFERENCE_REPO", "/tmp/opp"))
+SETTINGS = BenchSettings(repeats=2, warmup=1, stages=True)
+KW = dict(dtype="float32", precision="highest", max_matches="auto", seed=3)
+
+
+def _check_record(res, kpt_tol_px=1e-3):
+    a = res.agreement
+    assert a["matches_torch"] > 0, "thr 0 on a structured input must give matches"
+    assert a["same_match_set"], a
+    assert a["slots_K"] >= a["matches_torch"]
+    assert a["conf_max_abs_diff"] <= 1e-4 * max(a["conf_max"], 1.0)
+    assert a["kpts_max_diff_px"] <= kpt_tol_px
+    assert res.compile_s > 0 and np.isfinite(res.ratio) and res.ratio > 0
+    assert len(res.ours["runs"]) == len(res.torch["runs"]) == SETTINGS.repeats
+    assert res.flops["analytic_ours"] > 0 and res.flops["xla"] > 0
+    assert set(res.stages) == {"ours", "torch"} and res.stages["torch"]["backbone"] > 0
+
+
+def test_loftr_case_agrees_with_kornia():
+    pytest.importorskip("torch")
+    pytest.importorskip("kornia")
+    sizes = dict(d_model=32, nhead=4, d_fine=16, fine_nhead=4, initial_dim=16, block_dims=(16, 24, 32),
+                 n_coarse_layers=2)
+    res = run_case(loftr_case("0", (64, 96), sizes, **KW), SETTINGS)
+    _check_record(res)
+    assert res.info["preset"] == "LOFTR_OUTDOOR" and res.info["thr"] == 0.0
+    table = markdown_table({"machine": bench_flops.machine_info(), "results": [res.__dict__]})
+    assert res.name in table and json.dumps(res.__dict__, default=float)
+
+
+@pytest.mark.skipif(not (REFERENCE_REPO / "src" / "models" / "OnePosePlus").is_dir(),
+                    reason=f"no OnePose_Plus_Plus checkout at {REFERENCE_REPO} (set ONEPOSE_REFERENCE_REPO)")
+def test_matcher_case_agrees_with_reference():
+    pytest.importorskip("torch")
+    pytest.importorskip("einops")
+    from onepose_jax.eval.reference_torch import ONEPOSE_DEFAULT_CONFIG
+
+    cfg = copy.deepcopy(ONEPOSE_DEFAULT_CONFIG)
+    cfg["loftr_backbone"]["resnetfpn"].update(initial_dim=16, block_dims=[16, 24, 32])
+    cfg["keypoints_encoding"].update(descriptor_dim=32, keypoints_encoder=[8, 16])
+    cfg["loftr_coarse"].update(d_model=32, nhead=4, layer_iter_n=1)
+    cfg["loftr_fine"].update(d_model=16, nhead=4)
+    res = run_case(matcher_case(REFERENCE_REPO, 96, "0", (64, 64), cfg, **KW), SETTINGS)
+    _check_record(res)
+    assert res.info["n_points"] == 96 and res.flops["analytic_torch"] <= res.flops["analytic_ours"]
+
+
+def test_backbone_flop_count_matches_xla():
+    """The analytic conv count of the backbone agrees with XLA's cost analysis to 2 %.
+
+    XLA counts only the kernel taps inside the image (zero padding excluded) and adds the element-wise work;
+    at 256 x 384 both effects are about 1 %."""
+    cfg = BackboneConfig(initial_dim=16, block_dims=(16, 24, 32))
+    model = ResNetFPN(cfg, rngs=nnx.Rngs(0))
+    g, s = nnx.split(model)
+    x = jax.ShapeDtypeStruct((2, 256, 384, 1), jnp.float32)
+    cost = jax.jit(lambda s, x: nnx.merge(g, s)(x)).lower(s, x).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    ours = bench_flops.backbone_flops(cfg, 256, 384, batch=2)
+    assert abs(ours / float(cost["flops"]) - 1.0) <= 0.02
+
+
+def test_flop_counts_scale_and_peak():
+    m = bench_flops.matcher_flops(MATCHER, 512, 512, 2000, 64)
+    # the reference sizes: backbone ~ 252 GFLOP at 512x512 (SPEC 1.3 layer sizes), similarity 2*N*L*C
+    assert m["similarity"] == 2 * 2000 * 4096 * 256
+    assert m["total"] == sum(v for k, v in m.items() if k != "total")
+    assert bench_flops.matcher_flops(MATCHER, 512, 512, 2000, 128)["fine"] == 2 * m["fine"]
+    lo = bench_flops.loftr_flops(LOFTR_OUTDOOR, 480, 640, 0)
+    assert lo["backbone"] == bench_flops.backbone_flops(LOFTR_OUTDOOR.backbone, 480, 640, batch=2)
+    info = bench_flops.machine_info()
+    assert info["cores"] >= 1 and info["peak_gflops_bf16"] >= info["peak_gflops_fp32"] >= 0
+
+
+def test_settings_reject_bad_values():
+    with pytest.raises(ValueError, match="dtype"):
+        BenchSettings(dtype="float16")
+    with pytest.raises(ValueError, match="models"):
+        BenchSettings(models=("superglue",))
+    with pytest.raises(ValueError, match="repeats"):
+        BenchSettings(repeats=0)
