@@ -19,7 +19,7 @@ from ._load import KPT_TOL_PX, build_loaded, check_conf
 torch = pytest.importorskip("torch")
 kornia_loftr = pytest.importorskip("kornia.feature.loftr.loftr")
 
-H, W = 96, 128  # non-square; coarse grid 12 x 16
+H, W = 128, 160  # non-square; coarse grid 16 x 20 (12 / 14 matches at thr 0 with these weights)
 
 
 def _config(temp_bug_fix: bool) -> dict:
@@ -66,9 +66,10 @@ def test_kornia_loftr_parity(temp_bug_fix):
     img0, img1 = _pair(np.random.RandomState(3))
 
     seen = {}
+    # hooks must return None (a returned value would replace the module's output)
     hooks = [
-        tmodel.backbone.register_forward_hook(lambda m, i, o: seen.setdefault("backbone", o)),
-        tmodel.coarse_matching.register_forward_hook(lambda m, i, o: seen.setdefault("data", i[2])),
+        tmodel.backbone.register_forward_hook(lambda m, i, o: seen.update(backbone=o)),
+        tmodel.coarse_matching.register_forward_hook(lambda m, i, o: seen.update(data=i[2])),
     ]
     with torch.no_grad():
         tout = tmodel({"image0": torch.from_numpy(img0), "image1": torch.from_numpy(img1)})
@@ -91,7 +92,7 @@ def test_kornia_loftr_parity(temp_bug_fix):
 
     k0_ref, k1_ref = tout["keypoints0"].numpy(), tout["keypoints1"].numpy()
     n = k0_ref.shape[0]
-    assert n > 5, "the shifted pair must give real matches"
+    assert n >= 10, "the shifted pair must give real matches"
     valid = np.asarray(out.valid[0])
     assert valid.sum() == n and valid[:n].all()
     np.testing.assert_array_equal(np.asarray(out.i_ids[0, :n]), seen["data"]["i_ids"].numpy())
