@@ -62,7 +62,8 @@ def test_loftr_backbone_and_pe(loftr_run):
     bb.check("backbone#0.1", np.concatenate([feats.fine0, feats.fine1]), nchw_to_nhwc)
     pe = np.asarray(pe0[0]) - np.asarray(feats.coarse0[0]).reshape(pe0.shape[1:])
     ref = nchw_to_nhwc(bb["buffer/pe"])[0].reshape(pe.shape)
-    np.testing.assert_allclose(pe, ref, atol=1e-5 * 40)  # PE added to maps of magnitude <~40
+    # PE recovered by subtracting our map from our map + PE: exact up to rounding at the map's magnitude
+    np.testing.assert_allclose(pe, ref, atol=1e-6 * (1 + np.abs(np.asarray(pe0)).max()))
 
 
 def test_loftr_coarse_transformer_per_layer(parity_dir, loftr_run):
