@@ -176,11 +176,14 @@ class Lighting:
 
 @dataclass(frozen=True)
 class RenderOutput:
-    """color uint8 [H,W,3]; depth float32 [H,W] camera z in metres (0 = nothing); label int32 [H,W]."""
+    """color uint8 [H,W,3]; depth float32 [H,W] camera z in metres (0 = nothing); label int32 [H,W].
+
+    depth and label are None for a colour-only render (``Renderer.render(..., color_only=True)``).
+    """
 
     color: np.ndarray
-    depth: np.ndarray
-    label: np.ndarray
+    depth: np.ndarray | None
+    label: np.ndarray | None
 
 
 def gl_projection(K: np.ndarray, width: int, height: int, near: float, far: float) -> np.ndarray:
@@ -209,9 +212,15 @@ def gl_projection(K: np.ndarray, width: int, height: int, near: float, far: floa
 
 def linearize_depth(d_window: np.ndarray, near: float, far: float) -> np.ndarray:
     """Camera z in metres [H,W] from depth-buffer values in [0,1]; 0 where the buffer kept its clear value 1."""
-    z_ndc = 2.0 * d_window.astype(np.float64) - 1.0
-    z = 2.0 * far * near / ((far + near) - z_ndc * (far - near))
-    return np.where(d_window < 1.0, z, 0.0).astype(np.float32)
+    # In place, in float64, with the operations of z = 2fn / ((f+n) - (2d-1)(f-n)) in this order.
+    z = d_window.astype(np.float64)
+    z *= 2.0
+    z -= 1.0
+    z *= far - near
+    np.subtract(far + near, z, out=z)
+    np.divide(2.0 * far * near, z, out=z)
+    z[d_window >= 1.0] = 0.0
+    return z.astype(np.float32)
 
 
 def supersampled_K(K: np.ndarray, factor: int) -> np.ndarray:
@@ -281,16 +290,20 @@ class Renderer:
             label = self.ctx.texture((width, height), 1, dtype="f4")
             depth = self.ctx.depth_texture((width, height))  # not multisampled: exact per-pixel depth
             fbo = self.ctx.framebuffer(color_attachments=[color, label], depth_attachment=depth)
-            self._targets[(width, height)] = (fbo, color, label, depth)
+            # clears the label attachment alone (the main framebuffer's clear writes the background colour)
+            label_fbo = self.ctx.framebuffer(color_attachments=[label])
+            self._targets[(width, height)] = (fbo, label_fbo, color, label, depth)
         return self._targets[(width, height)]
 
     def render(self, drawables: list[Drawable], K: np.ndarray, T_cam_world: np.ndarray, size: tuple[int, int],
                lighting: Lighting, *, near: float = 0.02, far: float = 20.0,
-               background: tuple[float, float, float] = (0.0, 0.0, 0.0), supersample: int = 1) -> RenderOutput:
+               background: tuple[float, float, float] = (0.0, 0.0, 0.0), supersample: int = 1,
+               color_only: bool = False) -> RenderOutput:
         """Render ``drawables`` seen by camera K [3,3] at pose T_cam_world [4,4] into images of size (W, H).
 
         supersample > 1 renders the colour on a finer grid and averages blocks (anti-aliasing); depth and
-        labels always come from one sample at each pixel centre.
+        labels always come from one sample at each pixel centre. color_only: skip reading back depth and
+        labels (returned as None); the colour is the same.
         """
         width, height = int(size[0]), int(size[1])
         T = np.asarray(T_cam_world, np.float64)
@@ -300,26 +313,33 @@ class Renderer:
             raise ValueError(f"supersample must be >= 1, got {supersample}")
         if width < 1 or height < 1:
             raise ValueError(f"image size must be positive, got {size}")
-        color, depth, label = self._pass(drawables, K, T, width, height, lighting, near, far, background)
         if supersample > 1:
+            depth, label = (None, None) if color_only else self._pass(
+                drawables, K, T, width, height, lighting, near, far, background, color=False)[1:]
             s = supersample
             fine, _, _ = self._pass(drawables, supersampled_K(K, s), T, width * s, height * s, lighting, near, far,
-                                    background)
+                                    background, depth=False)
             import cv2
 
             # INTER_AREA with an integer factor is the mean over each s x s block
             color = cv2.resize(fine, (width, height), interpolation=cv2.INTER_AREA)
+        else:
+            color, depth, label = self._pass(drawables, K, T, width, height, lighting, near, far, background,
+                                             depth=not color_only)
         return RenderOutput(color=color, depth=depth, label=label)
 
-    def _pass(self, drawables, K, T_cam_world, width, height, lighting, near, far, background):
-        fbo, color_tex, label_tex, depth_tex = self._target(width, height)
+    def _pass(self, drawables, K, T_cam_world, width, height, lighting, near, far, background, *,
+              color: bool = True, depth: bool = True):
+        """One draw of the scene; returns (color or None, depth or None, label or None) as asked."""
+        fbo, label_fbo, color_tex, label_tex, depth_tex = self._target(width, height)
         fbo.use()
         fbo.viewport = (0, 0, width, height)
         self.ctx.enable(self._gl.DEPTH_TEST)
         self.ctx.disable(self._gl.CULL_FACE)  # unflipped rows mirror the winding; depth test resolves faces
         fbo.clear(*background, 1.0, depth=1.0)
         # The label attachment must be cleared to 0 separately from the colour clear value.
-        label_tex.write(np.zeros((height, width), np.float32).tobytes())
+        label_fbo.clear(0.0, 0.0, 0.0, 0.0)
+        fbo.use()
         P = gl_projection(K, width, height, near, far)
         R_cam_world = T_cam_world[:3, :3]
         dirs = [R_cam_world @ (np.asarray(d, float) / np.linalg.norm(d)) for d in lighting.directions]
@@ -346,10 +366,14 @@ class Renderer:
             tex.use(location=0)
             self.prog["u_tex"].value = 0
             self._vao(item.mesh).render(self._gl.TRIANGLES)
-        rgba = np.frombuffer(color_tex.read(), np.uint8).reshape(height, width, 4)
-        lab = np.frombuffer(label_tex.read(), np.float32).reshape(height, width)
-        dwin = np.frombuffer(depth_tex.read(), np.float32).reshape(height, width)
-        return (rgba[..., :3].copy(), linearize_depth(dwin, near, far), np.rint(lab).astype(np.int32))
+        rgb = lab = z = None
+        if color:
+            rgba = np.frombuffer(color_tex.read(), np.uint8).reshape(height, width, 4)
+            rgb = np.ascontiguousarray(rgba[..., :3])
+        if depth:
+            lab = np.rint(np.frombuffer(label_tex.read(), np.float32).reshape(height, width)).astype(np.int32)
+            z = linearize_depth(np.frombuffer(depth_tex.read(), np.float32).reshape(height, width), near, far)
+        return rgb, z, lab
 
 
 def raycast_depth(K: np.ndarray, T_cam_world: np.ndarray, triangles_world: np.ndarray,

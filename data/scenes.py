@@ -263,28 +263,52 @@ def draw_degradation(rng: np.random.Generator, strength: float) -> Degradation:
                        noise_sigma=float(rng.uniform(0, 4) * strength))
 
 
+def _tone(x: np.ndarray, deg: Degradation) -> np.ndarray:
+    """Exposure gain, clip to [0,1], gamma and scale to 8-bit levels, in place on float32 ``x`` (returned)."""
+    np.multiply(x, np.float32(deg.gain), out=x)
+    np.clip(x, 0, 1, out=x)
+    if deg.gamma != 1.0:
+        x **= np.float32(deg.gamma)
+    x *= 255.0
+    return x
+
+
 def apply_degradation(image: np.ndarray, deg: Degradation, rng: np.random.Generator,
                       pixel_scale: float = 1.0) -> np.ndarray:
-    """Degrade a uint8 [H,W,3] image; blur lengths are multiplied by ``pixel_scale`` (crop / full pixels)."""
+    """Degrade a uint8 [H,W,3] image; blur lengths are multiplied by ``pixel_scale`` (crop / full pixels).
+
+    Order: Gaussian blur, motion blur, gain, clip, gamma, noise (8-bit levels), rounding. Without blur the
+    tone curve depends on the 8-bit input alone, so it is evaluated on the 256 levels and looked up (the
+    same float32 operations, so the same values as evaluating it per pixel).
+    """
     import cv2
 
     if image.dtype != np.uint8 or image.ndim != 3:
         raise ValueError(f"image must be uint8 [H,W,3], got {image.dtype} {image.shape}")
-    x = image.astype(np.float32) / 255.0
-    if deg.blur_sigma * pixel_scale > 0.05:
-        x = cv2.GaussianBlur(x, (0, 0), sigmaX=deg.blur_sigma * pixel_scale)
+    sigma = deg.blur_sigma * pixel_scale
     length = deg.motion_px * pixel_scale
-    if length >= 1.0:
-        k = int(np.ceil(length)) | 1
-        kernel = np.zeros((k, k), np.float32)
-        c = k // 2
-        dx, dy = np.cos(deg.motion_angle) * length / 2, np.sin(deg.motion_angle) * length / 2
-        cv2.line(kernel, (int(round(c - dx)), int(round(c - dy))), (int(round(c + dx)), int(round(c + dy))), 1.0, 1)
-        x = cv2.filter2D(x, -1, kernel / kernel.sum())
-    x = np.clip(x * np.float32(deg.gain), 0, 1)
-    if deg.gamma != 1.0:
-        x = x ** np.float32(deg.gamma)
-    x *= 255.0
+    if sigma <= 0.05 and length < 1.0:
+        levels = _tone(np.arange(256, dtype=np.float32) / 255.0, deg)
+        if deg.noise_sigma <= 0:
+            return cv2.LUT(image, np.clip(np.rint(levels), 0, 255).astype(np.uint8))
+        x = cv2.LUT(image, levels)
+    else:
+        x = image.astype(np.float32) / 255.0
+        if sigma > 0.05:
+            x = cv2.GaussianBlur(x, (0, 0), sigmaX=sigma)
+        if length >= 1.0:
+            k = int(np.ceil(length)) | 1
+            kernel = np.zeros((k, k), np.float32)
+            c = k // 2
+            dx, dy = np.cos(deg.motion_angle) * length / 2, np.sin(deg.motion_angle) * length / 2
+            cv2.line(kernel, (int(round(c - dx)), int(round(c - dy))), (int(round(c + dx)), int(round(c + dy))),
+                     1.0, 1)
+            x = cv2.filter2D(x, -1, kernel / kernel.sum())
+        x = _tone(x, deg)
     if deg.noise_sigma > 0:
-        x += rng.standard_normal(x.shape, dtype=np.float32) * np.float32(deg.noise_sigma)
-    return np.clip(np.rint(x), 0, 255).astype(np.uint8)
+        noise = rng.standard_normal(x.shape, dtype=np.float32)
+        noise *= np.float32(deg.noise_sigma)
+        x += noise
+    np.rint(x, out=x)
+    np.clip(x, 0, 255, out=x)
+    return x.astype(np.uint8)

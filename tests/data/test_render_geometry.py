@@ -182,3 +182,25 @@ def test_mask_excludes_occluder_and_depth_is_the_nearest_surface(renderer):
     np.testing.assert_array_equal(both.label == 1, hidden & ~occ)
     np.testing.assert_allclose(both.depth[occ], 0.5 * centre_cam[2], rtol=1e-5)
     np.testing.assert_array_equal(both.depth[both.label == 1], alone.depth[both.label == 1])
+
+
+def test_labels_and_depth_are_cleared_between_renders_and_color_only_gives_the_same_colour(renderer):
+    model = build_object(SPECS[1])
+    items = [Drawable(m, mat, T, 2) for m, mat, T in model.parts]
+    T0, T1 = _poses(2, 13, 0.5 * np.linalg.norm(model.extent))
+    first = renderer.render(items, K, T0, (W, H), Lighting(), background=(0.2, 0.1, 0.05))
+    assert (first.label == 2).sum() > 100
+    # nothing drawn: the previous frame's labels and depth must not survive (label 0 is "nothing")
+    empty = renderer.render([], K, T1, (W, H), Lighting(), background=(0.9, 0.9, 0.9))
+    assert not empty.label.any() and not empty.depth.any()
+    assert (empty.color == round(0.9 * 255)).all()
+    for ss in (1, 2):
+        full = renderer.render(items, K, T1, (W, H), Lighting(), supersample=ss)
+        only = renderer.render(items, K, T1, (W, H), Lighting(), supersample=ss, color_only=True)
+        assert only.depth is None and only.label is None
+        np.testing.assert_array_equal(only.color, full.color)
+        assert full.color.flags.c_contiguous and full.color.shape == (H, W, 3)
+    # the 1x depth and labels of a supersampled render are those of a plain render
+    plain = renderer.render(items, K, T1, (W, H), Lighting())
+    np.testing.assert_array_equal(full.label, plain.label)
+    np.testing.assert_array_equal(full.depth, plain.depth)
