@@ -19,8 +19,15 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--objects", default=None,
                    help="comma-separated object names of the set (default: all); 'train' or 'val' pick a split")
     p.add_argument("--frames", type=int, default=None, help="frames per sequence (default: the preset's)")
+    p.add_argument("--test-frames", type=int, default=None,
+                   help="frames of each test sequence (default: the preset's; the preset's default is --frames)")
+    p.add_argument("--jobs", "-j", type=int, default=None,
+                   help="worker processes, one object at a time each (default: the number of CPUs); "
+                        "the files do not depend on it")
+    p.add_argument("--crop-depth", action="store_true",
+                   help="also write depth_crop/ and mask_crop/ (depth and mask at the crops, K_crop)")
     p.add_argument("--seed", type=int, default=None, help="seed (default: the set's); same seed, same files")
-    p.add_argument("--preset", default=None, help="capture preset: default or tiny (default: the set's)")
+    p.add_argument("--preset", default=None, help="capture preset: default, small or tiny (default: the set's)")
     p.add_argument("--supersample", type=int, default=None, help="colour anti-aliasing factor (default: preset)")
     p.add_argument("--crop-style", choices=("reference", "render"), default=None,
                    help="reference: black outside the box as the reference crop; render: scene content")
@@ -31,8 +38,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def run(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
-    from onepose_jax.data.render import Renderer
-    from onepose_jax.data.synth import PRESETS, load_bundled, render_capture
+    from onepose_jax.data.synth import PRESETS, load_bundled, render_set
 
     bundle = load_bundled(args.set)
     preset = args.preset or bundle.preset
@@ -43,6 +49,12 @@ def run(argv: list[str]) -> int:
     changes = {}
     if args.frames is not None:
         changes["frames"] = args.frames
+        if args.test_frames is None and config.test_frames is not None:
+            changes["test_frames"] = args.frames  # --frames alone sets both sequences
+    if args.test_frames is not None:
+        changes["test_frames"] = args.test_frames
+    if args.crop_depth:
+        changes["crop_depth"] = True
     if args.supersample is not None:
         changes["supersample"] = args.supersample
     if args.crop_style is not None:
@@ -74,18 +86,20 @@ def run(argv: list[str]) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
+    if args.jobs is not None and args.jobs < 1:
+        print(f"onepose render: --jobs must be >= 1, got {args.jobs}")
+        return 2
+
     start = time.perf_counter()
     rows = []
-    with Renderer() as renderer:
-        for obj in objects:
-            t0 = time.perf_counter()
-            summary = render_capture(obj.spec, out / obj.dir_name, seed=seed, config=config, renderer=renderer)
-            summary.update(split=obj.split, textured=obj.spec.textured, seconds=round(time.perf_counter() - t0, 2))
-            rows.append(summary)
-            seqs = ", ".join(f"{s['sequence']} {s['frames']}f {s['background']}/{s['lighting']}"
-                             f"{' +occluder' if s['occluder'] else ''}" for s in summary["sequences"])
-            print(f"{obj.dir_name:<28} {obj.split:<5} {'textured' if obj.spec.textured else 'low-tex':<8} "
-                  f"box {'x'.join(f'{v * 100:.1f}' for v in summary['extent_m'])} cm  {seqs}  {summary['seconds']:.1f}s")
+    for obj, summary in render_set(objects, out, seed=seed, config=config, jobs=args.jobs):
+        summary.update(split=obj.split, textured=obj.spec.textured)
+        rows.append(summary)
+        seqs = ", ".join(f"{s['sequence']} {s['frames']}f {s['background']}/{s['lighting']}"
+                         f"{' +occluder' if s['occluder'] else ''}" for s in summary["sequences"])
+        print(f"{obj.dir_name:<28} {obj.split:<5} {'textured' if obj.spec.textured else 'low-tex':<8} "
+              f"box {'x'.join(f'{v * 100:.1f}' for v in summary['extent_m'])} cm  {seqs}  {summary['seconds']:.1f}s",
+              flush=True)
     total = time.perf_counter() - start
     split = {k: [o.dir_name for o in objects if o.split == k] for k in ("train", "val")}
     manifest = {"set": bundle.name, "seed": seed, "preset": preset, "split": split, "objects": rows,

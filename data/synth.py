@@ -6,7 +6,8 @@ scene choices). Per sequence ``<name>-1`` (reference) and ``<name>-2`` (test), w
 ``color/`` 512x512 crops around the projected box (SPEC 4) with ``intrin_ba/`` K_crop, ``poses_ba/`` T_cam_obj,
 ``color_full/`` full frames with ``intrin/`` K, ``reproj_box/`` projected corners, and for checking
 ``depth/`` (full frame, uint16 PNG, depth_m = png / 10000, 0 = nothing or beyond 6.5535 m) and ``mask/``
-(full frame, uint8 PNG 0/255, the visible part of the object: occluders excluded).
+(full frame, uint8 PNG 0/255, the visible part of the object: occluders excluded); with
+``CaptureConfig.crop_depth`` also ``depth_crop/`` and ``mask_crop/`` (the same at the crops, K_crop).
 
 The test sequence differs from the reference one in background, lighting and camera path.
 """
@@ -14,7 +15,10 @@ The test sequence differs from the reference one in background, lighting and cam
 from __future__ import annotations
 
 import json
+import os
+import time
 import zlib
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -46,7 +50,9 @@ class CaptureConfig:
     horizontal field of view of the full frames; supersample: colour anti-aliasing factor; crop_style:
     'reference' (black outside the projected box and the full frame, as the reference's two-stage crop,
     SPEC 4) or 'render' (scene content everywhere); degrade: strength of noise/blur/exposure (0 = none);
-    occluder_test / occluder_reference: place a post beside the object in that sequence; path: camera path.
+    occluder_test / occluder_reference: place a post beside the object in that sequence; path: camera path;
+    test_frames: frames of the test sequence (None = ``frames``); crop_depth: also write depth and mask at
+    the crops (``depth_crop/``, ``mask_crop/``, zero where a 'reference' crop is black).
     """
 
     frames: int = 16
@@ -59,10 +65,14 @@ class CaptureConfig:
     occluder_test: bool = True
     occluder_reference: bool = False
     path: PathConfig = field(default_factory=PathConfig)
+    test_frames: int | None = None
+    crop_depth: bool = False
 
     def __post_init__(self) -> None:
         if self.frames < 1:
             raise ValueError(f"frames must be >= 1, got {self.frames}")
+        if self.test_frames is not None and self.test_frames < 1:
+            raise ValueError(f"test_frames must be >= 1 (or None), got {self.test_frames}")
         if self.crop_style not in ("reference", "render"):
             raise ValueError(f"crop_style must be 'reference' or 'render', got {self.crop_style!r}")
         if min(self.full_size) < 16 or self.crop_size < 16:
@@ -136,9 +146,21 @@ def _reference_valid(bc, full_size: tuple[int, int]) -> np.ndarray:
     return bc.image(np.full((h, w), 255, np.uint8), interpolation=0) > 0
 
 
+def _depth_png(depth: np.ndarray) -> np.ndarray:
+    """Depth [H,W] (m, 0 = nothing) as uint16 PNG levels (DEPTH_SCALE per metre; 0 beyond 6.5535 m)."""
+    levels = np.rint(depth.astype(np.float64) * DEPTH_SCALE)
+    return np.where(levels <= 65535, levels, 0).astype(np.uint16)
+
+
+def _mask_png(label: np.ndarray) -> np.ndarray:
+    """The object's mask [H,W] from rendered labels: uint8 0/255."""
+    return np.where(label == LABEL_OBJECT, 255, 0).astype(np.uint8)
+
+
 def render_sequence(renderer: Renderer, model: ObjectModel, plan: SequencePlan, seq_dir: Path,
-                    config: CaptureConfig) -> dict:
-    """Render and write one sequence; returns a summary dict (frames, timings, mean box size)."""
+                    config: CaptureConfig, *, frames: int | None = None) -> dict:
+    """Render and write one sequence of ``frames`` frames (None = ``config.frames``); returns a summary dict
+    (frames, scene choices, mean box size)."""
     from .arkit import write_intrinsics_txt
     from .crop import crop_from_corners
     from .onepose import write_frame
@@ -150,7 +172,8 @@ def render_sequence(renderer: Renderer, model: ObjectModel, plan: SequencePlan, 
     K = full_intrinsics(config)
     w, h = config.full_size
     fov_y = 2 * np.arctan(0.5 * h / K[1, 1])
-    poses = handheld_path(rng, config.frames, radius=radius, fov_y=fov_y, config=config.path)
+    n = config.frames if frames is None else frames
+    poses = handheld_path(rng, n, radius=radius, fov_y=fov_y, config=config.path)
     far_cam = float(np.linalg.norm(poses[:, :3, 3], axis=1).max())
     scene = background(plan.background, rng, floor_z=floor_z, keep_out=far_cam + 0.05)
     if plan.occluder:
@@ -166,19 +189,23 @@ def render_sequence(renderer: Renderer, model: ObjectModel, plan: SequencePlan, 
         bc = crop_from_corners(corners_2d, config.crop_size)
         K_crop = bc.intrinsics(K)
         full = renderer.render(drawables, K, T, (w, h), light, background=bg_colour, supersample=config.supersample)
+        # depth and labels of the crop are read back only when they are written
         crop = renderer.render(drawables, K_crop, T, (config.crop_size, config.crop_size), light,
-                               background=bg_colour, supersample=config.supersample)
+                               background=bg_colour, supersample=config.supersample, color_only=not config.crop_depth)
+        extras = {"depth": _depth_png(full.depth), "mask": _mask_png(full.label)}
         crop_rgb = crop.color
         if config.crop_style == "reference":
-            crop_rgb = np.where(_reference_valid(bc, (w, h))[..., None], crop_rgb, 0).astype(np.uint8)
+            valid = _reference_valid(bc, (w, h))
+            crop_rgb = np.where(valid[..., None], crop_rgb, 0).astype(np.uint8)
+        if config.crop_depth:
+            keep = valid if config.crop_style == "reference" else True
+            extras["depth_crop"] = np.where(keep, _depth_png(crop.depth), 0).astype(np.uint16)
+            extras["mask_crop"] = np.where(keep, _mask_png(crop.label), 0).astype(np.uint8)
         deg = draw_degradation(rng, config.degrade)
         full_rgb = apply_degradation(full.color, deg, rng)
         crop_rgb = apply_degradation(crop_rgb, deg, rng, pixel_scale=float(K_crop[0, 0] / K[0, 0]))
-        depth = np.rint(full.depth.astype(np.float64) * DEPTH_SCALE)
-        depth = np.where(depth <= 65535, depth, 0).astype(np.uint16)
-        mask = np.where(full.label == LABEL_OBJECT, 255, 0).astype(np.uint8)
         write_frame(seq_dir, i, crop_rgb[..., ::-1], K_crop, T, image_full=full_rgb[..., ::-1], K_full=K,
-                    reproj_box=corners_2d, extras={"depth": depth, "mask": mask})
+                    reproj_box=corners_2d, extras=extras)
         widths.append(float(bc.box[2] - bc.box[0]))
     return {"sequence": plan.name, "frames": int(len(poses)), "background": plan.background,
             "lighting": plan.lighting, "occluder": plan.occluder, "mean_box_width_px": float(np.mean(widths))}
@@ -208,7 +235,9 @@ def render_capture(spec: ObjectSpec, obj_dir: str | Path, *, seed: int, config: 
         write_box(obj_dir, model.box3d_corners)
         diameter = _mesh_ply(model, obj_dir / "model.ply")
         (obj_dir / "diameter.txt").write_text(f"{diameter!r}\n")
-        seqs = [render_sequence(renderer, model, p, obj_dir / p.name, config) for p in plans]
+        counts = [config.frames, config.frames if config.test_frames is None else config.test_frames]
+        seqs = [render_sequence(renderer, model, p, obj_dir / p.name, config, frames=n)
+                for p, n in zip(plans, counts, strict=True)]
     finally:
         if own:
             renderer.release()
@@ -218,6 +247,70 @@ def render_capture(spec: ObjectSpec, obj_dir: str | Path, *, seed: int, config: 
     tmp.write_text(json.dumps(meta, indent=1, sort_keys=True))
     tmp.replace(obj_dir / "render.json")
     return {"object": obj_dir.name, "extent_m": [round(v, 4) for v in model.extent.tolist()], "sequences": seqs}
+
+
+def default_jobs() -> int:
+    """Worker processes for ``render_set``: the CPUs this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+_WORKER_RENDERER: Renderer | None = None  # one EGL context per worker process, made on its first object
+
+
+def _worker_init(raster_threads: int) -> None:
+    # Mesa's llvmpipe starts one raster thread per CPU in every process; with one process per CPU that
+    # oversubscribes the machine. A value the user set wins. Thread counts do not change the pixels.
+    os.environ.setdefault("LP_NUM_THREADS", str(raster_threads))
+
+
+def _render_timed(spec: ObjectSpec, obj_dir: Path, seed: int, config: CaptureConfig,
+                  renderer: Renderer | None = None) -> dict:
+    global _WORKER_RENDERER
+    if renderer is None:
+        if _WORKER_RENDERER is None:
+            _WORKER_RENDERER = Renderer()
+        renderer = _WORKER_RENDERER
+    t0 = time.perf_counter()
+    summary = render_capture(spec, obj_dir, seed=seed, config=config, renderer=renderer)
+    summary["seconds"] = round(time.perf_counter() - t0, 2)
+    return summary
+
+
+def render_set(objects: Sequence[BundledObject], out: str | Path, *, seed: int,
+               config: CaptureConfig = PRESETS["default"], jobs: int | None = None) -> Iterator[tuple]:
+    """Render objects into ``out/<dir_name>`` with ``jobs`` processes (None = ``default_jobs()``).
+
+    Yields (object, summary dict with 'seconds') in the order of ``objects``, each as soon as it and all
+    before it are done. Every object's files depend only on its spec, the seed and the config (the scene
+    seeds come from the seed and the object's name, ``plan_sequences``), so the files are the same for any
+    number of jobs. Worker processes are spawned (an EGL context does not survive a fork).
+    """
+    out = Path(out)
+    jobs = default_jobs() if jobs is None else int(jobs)
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    jobs = min(jobs, len(objects))
+    if jobs <= 1:
+        with Renderer() as renderer:
+            for obj in objects:
+                yield obj, _render_timed(obj.spec, out / obj.dir_name, seed, config, renderer)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    threads = max(1, default_jobs() // jobs)
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
+                             initargs=(threads,)) as pool:
+        futures = [pool.submit(_render_timed, obj.spec, out / obj.dir_name, seed, config) for obj in objects]
+        try:
+            for obj, fut in zip(objects, futures, strict=True):
+                yield obj, fut.result()
+        finally:
+            for fut in futures:
+                fut.cancel()
 
 
 BUNDLED = Path(__file__).resolve().parent / "bundled"

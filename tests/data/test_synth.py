@@ -180,3 +180,79 @@ def test_look_at_centres_the_target():
         T = look_at(rng.normal(0, 0.5, 3) + [0, 0, 0.6], target, roll=rng.uniform(-1, 1))
         np.testing.assert_allclose(project(K, T, target[None])[0], K[:2, 2], atol=1e-9)
         np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
+
+
+def test_degradation_lookup_matches_per_pixel_tone_curve_and_noise_has_its_sigma():
+    from onepose_jax.data.scenes import Degradation, apply_degradation, draw_degradation
+
+    img = np.random.default_rng(0).integers(0, 256, (37, 53, 3), dtype=np.uint8)
+    for gain, gamma, sigma in ((1.3, 0.9, 0.0), (0.7, 1.2, 2.5), (1.0, 1.0, 0.0)):
+        deg = Degradation(gain=gain, gamma=gamma, noise_sigma=sigma)
+        got = apply_degradation(img, deg, np.random.default_rng(1))
+        # the documented order evaluated at every pixel, in float32
+        x = np.clip(img.astype(np.float32) / 255.0 * np.float32(gain), 0, 1) ** np.float32(gamma) * 255.0
+        x = x + np.random.default_rng(1).standard_normal(x.shape, dtype=np.float32) * np.float32(sigma)
+        np.testing.assert_array_equal(got, np.clip(np.rint(x), 0, 255).astype(np.uint8))
+    np.testing.assert_array_equal(apply_degradation(img, draw_degradation(np.random.default_rng(2), 0.0), None), img)
+    flat = np.full((200, 200, 3), 128, np.uint8)
+    noisy = apply_degradation(flat, Degradation(noise_sigma=3.0), np.random.default_rng(3)).astype(float)
+    assert abs(noisy.mean() - 128) < 0.1 and abs(noisy.std() - 3.0) < 0.1  # rounding adds 1/12 to the variance
+    blurred = apply_degradation(img, Degradation(blur_sigma=1.0), np.random.default_rng(4))
+    assert blurred.std() < 0.8 * img.std()  # the blur path smooths
+
+
+def test_crop_depth_and_mask_follow_k_crop_and_test_frames_sets_the_test_length(tmp_path, renderer):
+    from onepose_jax.data.crop import crop_from_corners
+
+    spec = ObjectSpec("book", "box", 0.2, "photo:camera", aspect=(1.0, 0.75, 0.2))
+    cfg = replace(TINY, test_frames=2, crop_depth=True)
+    render_capture(spec, tmp_path / "book", seed=1, config=cfg, renderer=renderer)
+    model = build_object(spec)
+    tris = np.concatenate([(m.vertices @ T[:3, :3].T + T[:3, 3])[m.faces] for m, _, T in model.parts])
+    S = cfg.crop_size
+    ys, xs = np.mgrid[0:S, 0:S]
+    checked = 0
+    for name, n in (("book-1", 3), ("book-2", 2)):
+        seq = op.read_sequence(tmp_path / "book" / name, extras=("depth", "mask", "depth_crop", "mask_crop"))
+        assert len(seq) == n
+        for k in range(n):
+            depth = op.read_extra(seq.extra_paths["depth_crop"][k]).astype(np.float64) / DEPTH_SCALE
+            mask = op.read_extra(seq.extra_paths["mask_crop"][k]) > 0
+            assert depth.shape == (S, S) and mask.any()
+            # every pixel centre: the ray cast through K_crop finds the object exactly where the mask says
+            # (but for the 1 px silhouette boundary), at the stored depth
+            px = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
+            hit = raycast_depth(seq.K_crop[k], seq.T_cam_obj[k], tris, px).reshape(S, S)
+            inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+            outer = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+            # compared where the crop shows the scene (not degraded: the reference crop's blanks are 0)
+            filled = cv2.imread(str(seq.image_paths[k]), cv2.IMREAD_UNCHANGED).any(axis=2)
+            assert (hit[inner] > 0).all() and not (hit[filled & ~outer] > 0).any()
+            np.testing.assert_allclose(depth[inner], hit[inner], rtol=0, atol=PNG_DEPTH_TOL_M)
+            # black bands of the reference crop: no depth and no mask there either
+            bc = crop_from_corners(seq.reproj_box[k], S)
+            x0, y0, x1, y1 = bc.box
+            top, bottom = bc.corners_to_crop(np.array([[x0, y0], [x1, y1]], float))[:, 1]
+            outside = (ys < np.floor(top) - 1) | (ys > np.ceil(bottom) + 1)
+            assert not depth[outside].any() and not mask[outside].any()
+            checked += int(inner.sum())
+    assert checked > 100
+    meta = json.loads((tmp_path / "book" / "render.json").read_text())
+    assert meta["config"]["test_frames"] == 2 and meta["config"]["crop_depth"] is True
+
+
+def test_parallel_jobs_write_the_same_files(tmp_path):
+    from onepose_jax.data.synth import render_set
+
+    objects = [o for o in load_bundled("default").objects if o.spec.name in ("can", "stone")]
+    cfg = replace(TINY, frames=2)
+    serial = [s for _, s in render_set(objects, tmp_path / "one", seed=4, config=cfg, jobs=1)]
+    parallel = list(render_set(objects, tmp_path / "two", seed=4, config=cfg, jobs=2))
+    assert [o.spec.name for o, _ in parallel] == ["can", "stone"]  # the order of the objects
+    for s, (_, p) in zip(serial, parallel, strict=True):
+        assert {k: v for k, v in s.items() if k != "seconds"} == {k: v for k, v in p.items() if k != "seconds"}
+    a, b = _files(tmp_path / "one"), _files(tmp_path / "two")
+    assert len(a) > 40 and a.keys() == b.keys()
+    assert [k for k in a if a[k] != b[k]] == []
+    with pytest.raises(ValueError, match="jobs must be >= 1"):
+        next(render_set(objects, tmp_path / "x", seed=4, config=cfg, jobs=0))
