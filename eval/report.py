@@ -324,12 +324,12 @@ def write_report(
     return s
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Print the table of a results file: `python -m onepose_jax.eval.report results.json|csv`."""
+def main(argv: Sequence[str] | None = None, prog: str = "python -m onepose_jax.eval.report") -> int:
+    """Print the table of a results file (`onepose report results.json|csv`)."""
     import argparse
 
     ref = M.REFERENCE_THRESHOLDS
-    ap = argparse.ArgumentParser(prog="python -m onepose_jax.eval.report", description=main.__doc__)
+    ap = argparse.ArgumentParser(prog=prog, description=main.__doc__)
     ap.add_argument("results", help="results.json or results.csv written by write_report")
     ap.add_argument("--cm-degree", type=float, nargs="+", default=list(ref.cm_degree))
     ap.add_argument("--add-fraction", type=float, default=ref.add_fraction)
