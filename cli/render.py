@@ -83,12 +83,11 @@ def run(argv: list[str]) -> int:
                 return 2
         objects = list(dict.fromkeys(picked))
     seed = bundle.seed if args.seed is None else args.seed
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-
     if args.jobs is not None and args.jobs < 1:
         print(f"onepose render: --jobs must be >= 1, got {args.jobs}")
         return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
 
     start = time.perf_counter()
     rows = []

@@ -80,7 +80,11 @@ class CaptureConfig:
 
 
 PRESETS = {
+    # the bundled set's preset: 16 views a turn (22.5 degrees apart) for the SfM, 16 test frames
     "default": CaptureConfig(),
+    # the same images, fewer of them (about half the time): 12 reference views (30 degrees apart, still
+    # several SfM pairs per view within 60 degrees) and 4 test frames (a smoke test of the evaluation)
+    "small": CaptureConfig(frames=12, test_frames=4),
     # small and clean: for tests and quick looks
     "tiny": CaptureConfig(frames=4, full_size=(160, 120), crop_size=64, supersample=1, degrade=0.0),
 }

@@ -135,7 +135,8 @@ def test_bundled_set_definition():
 
 def test_cli_renders_and_reader_accepts(tmp_path, capsys):
     out = tmp_path / "set"
-    rc = render_cli(["--out", str(out), "--objects", "cereal,stone", "--frames", "2", "--preset", "tiny"])
+    rc = render_cli(["--out", str(out), "--objects", "cereal,stone", "--frames", "2", "--preset", "tiny",
+                     "--jobs", "1"])
     assert rc == 0
     text = capsys.readouterr().out
     assert "0002-cereal-textured" in text and "0013-stone-lowtexture" in text and "wrote 2 objects" in text
@@ -146,6 +147,22 @@ def test_cli_renders_and_reader_accepts(tmp_path, capsys):
         assert all(len(op.read_sequence(p, extras=("depth", "mask"))) == 2 for p in obj.sequence_dirs)
     assert render_cli(["--out", str(out), "--objects", "teapot"]) == 2
     assert "no object 'teapot'" in capsys.readouterr().out
+    assert render_cli(["--out", str(out), "--jobs", "0"]) == 2
+    assert "--jobs must be >= 1" in capsys.readouterr().out
+    assert render_cli(["--out", str(out), "--test-frames", "0"]) == 2
+    assert "test_frames must be >= 1" in capsys.readouterr().out
+
+
+def test_cli_frame_counts_with_a_preset_that_shortens_the_test_sequence(tmp_path):
+    small = PRESETS["small"]
+    assert small.test_frames is not None and small.test_frames < small.frames
+    out = tmp_path / "set"
+    # --frames alone sets both sequences, --test-frames the test one
+    for argv, counts in ((["--frames", "2"], [2, 2]), (["--frames", "2", "--test-frames", "1"], [2, 1])):
+        assert render_cli(["--out", str(out), "--objects", "ball", "--preset", "small", "--jobs", "1",
+                           "--no-degrade", *argv]) == 0
+        summary = json.loads((out / "render_summary.json").read_text())
+        assert [s["frames"] for s in summary["objects"][0]["sequences"]] == counts
 
 
 def test_reference_crop_is_black_outside_the_box_band(tmp_path, renderer):
