@@ -22,8 +22,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--test-frames", type=int, default=None,
                    help="frames of each test sequence (default: the preset's; the preset's default is --frames)")
     p.add_argument("--jobs", "-j", type=int, default=None,
-                   help="worker processes, one object at a time each (default: the number of CPUs); "
-                        "the files do not depend on it")
+                   help="worker processes, one object at a time each (default: one per CPU, fewer for "
+                        "small sets: starting one costs about 1.5 CPU-s); the files do not depend on it")
     p.add_argument("--crop-depth", action="store_true",
                    help="also write depth_crop/ and mask_crop/ (depth and mask at the crops, K_crop)")
     p.add_argument("--seed", type=int, default=None, help="seed (default: the set's); same seed, same files")

@@ -253,12 +253,30 @@ def render_capture(spec: ObjectSpec, obj_dir: str | Path, *, seed: int, config: 
     return {"object": obj_dir.name, "extent_m": [round(v, 4) for v in model.extent.tolist()], "sequences": seqs}
 
 
-def default_jobs() -> int:
-    """Worker processes for ``render_set``: the CPUs this process may run on."""
+def cpu_count() -> int:
+    """The CPUs this process may run on."""
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
         return os.cpu_count() or 1
+
+
+# Measured on Mesa llvmpipe (docs/rendering.md): CPU seconds per rendered pixel of a frame (full frame plus
+# crop, degraded, four PNGs written), per object (mesh, PLY, textures), and to start a worker process
+# (imports of trimesh/scipy, cv2, moderngl and an EGL context).
+_CPU_S_PER_PIXEL = 2.1e-7
+_CPU_S_PER_OBJECT = 0.1
+_CPU_S_PER_WORKER = 1.5
+
+
+def auto_jobs(n_objects: int, config: CaptureConfig) -> int:
+    """Worker processes worth starting for ``n_objects`` objects: one per CPU, fewer when the work is so
+    small that starting workers costs more than they save (``tiny`` sets render fastest in one process)."""
+    w, h = config.full_size
+    frames = config.frames + (config.frames if config.test_frames is None else config.test_frames)
+    work = n_objects * (_CPU_S_PER_OBJECT + frames * (w * h + config.crop_size ** 2) * _CPU_S_PER_PIXEL)
+    # k workers pay off when work / k + start-up < work, i.e. work > start-up * k / (k - 1) >= 2 start-ups
+    return max(1, min(cpu_count(), n_objects, int(work // (2 * _CPU_S_PER_WORKER))))
 
 
 _WORKER_RENDERER: Renderer | None = None  # one EGL context per worker process, made on its first object
@@ -285,7 +303,7 @@ def _render_timed(spec: ObjectSpec, obj_dir: Path, seed: int, config: CaptureCon
 
 def render_set(objects: Sequence[BundledObject], out: str | Path, *, seed: int,
                config: CaptureConfig = PRESETS["default"], jobs: int | None = None) -> Iterator[tuple]:
-    """Render objects into ``out/<dir_name>`` with ``jobs`` processes (None = ``default_jobs()``).
+    """Render objects into ``out/<dir_name>`` with ``jobs`` processes (None = ``auto_jobs``).
 
     Yields (object, summary dict with 'seconds') in the order of ``objects``, each as soon as it and all
     before it are done. Every object's files depend only on its spec, the seed and the config (the scene
@@ -293,7 +311,7 @@ def render_set(objects: Sequence[BundledObject], out: str | Path, *, seed: int,
     number of jobs. Worker processes are spawned (an EGL context does not survive a fork).
     """
     out = Path(out)
-    jobs = default_jobs() if jobs is None else int(jobs)
+    jobs = auto_jobs(len(objects), config) if jobs is None else int(jobs)
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
     jobs = min(jobs, len(objects))
@@ -305,7 +323,7 @@ def render_set(objects: Sequence[BundledObject], out: str | Path, *, seed: int,
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    threads = max(1, default_jobs() // jobs)
+    threads = max(1, cpu_count() // jobs)
     with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
                              initargs=(threads,)) as pool:
         futures = [pool.submit(_render_timed, obj.spec, out / obj.dir_name, seed, config) for obj in objects]

@@ -273,3 +273,12 @@ def test_parallel_jobs_write_the_same_files(tmp_path):
     assert [k for k in a if a[k] != b[k]] == []
     with pytest.raises(ValueError, match="jobs must be >= 1"):
         next(render_set(objects, tmp_path / "x", seed=4, config=cfg, jobs=0))
+
+
+def test_auto_jobs_one_per_cpu_for_real_work_one_for_tiny_sets():
+    from onepose_jax.data.synth import auto_jobs, cpu_count
+
+    assert auto_jobs(15, PRESETS["tiny"]) == 1  # starting a worker costs more than the whole set
+    assert auto_jobs(15, PRESETS["default"]) == min(cpu_count(), 15)
+    assert auto_jobs(1, PRESETS["default"]) == 1
+    assert 1 <= auto_jobs(1000, PRESETS["default"]) == cpu_count()
