@@ -46,7 +46,9 @@ DEPTH_SCALE = 10000.0  # depth PNG units per metre (data/synth.py: 0.1 mm)
 PLANE_DEPTH = 1.0  # depth of the plane of homography pairs in camera 0 (any positive value: t = 0)
 #: skimage.data photographs for training homographies / held out for evaluation (licences: docs/match_quality.md)
 TRAIN_PHOTOS = ("astronaut", "brick", "grass", "gravel", "rocket", "hubble_deep_field")
-EVAL_PHOTOS = ("camera", "chelsea", "coffee")
+# Held out from every training input: neither homography-trained nor among the photographs that rendering uses
+# for object textures and backgrounds (data/objects.PHOTO_LICENSES); tests/train/test_loftr_data.py checks it.
+EVAL_PHOTOS = ("coins", "immunohistochemistry", "text")
 PAIR_KEYS = ("image0", "image1", "depth0", "depth1", "K0", "K1", "T_cam0_obj", "T_cam1_obj", "H_0to1",
              "is_homography")
 

@@ -15,6 +15,7 @@ from onepose_jax.train.loftr_data import (
     PairConfig,
     homography_pair,
     homography_to_planar,
+    photo_gray,
     relative_transform,
     rotation_angle_deg,
     warp_with_depth,
@@ -192,3 +193,18 @@ def test_errors_name_the_problem(tmp_path, capture):
         LoftrPairs([capture], dataclasses.replace(CFG, min_deg=0.0, max_deg=1e-3))
     with pytest.raises(ValueError, match="index"):
         LoftrPairs((), CFG).pair(-1)
+
+
+def test_evaluation_photos_are_held_out_from_every_training_input():
+    """The real-photo evaluation must not see pixels the shipped weights were trained on: no training
+    homography photo and none of the photographs rendering may put on objects or backgrounds."""
+    from onepose_jax.data.objects import PHOTO_LICENSES
+    from onepose_jax.data.synth import load_bundled
+    from onepose_jax.train.loftr_data import EVAL_PHOTOS, TRAIN_PHOTOS
+
+    textures = {o.spec.texture.split(":", 1)[1] for o in load_bundled("default").objects if ":" in o.spec.texture}
+    assert textures <= set(PHOTO_LICENSES)  # every bundled texture comes from the rendering pool
+    assert not set(EVAL_PHOTOS) & (set(TRAIN_PHOTOS) | set(PHOTO_LICENSES))
+    for name in EVAL_PHOTOS:  # each one is shipped with scikit-image and loads as a real photograph
+        pair = homography_pair(photo_gray(name), np.random.default_rng(0), S, HomographyConfig())
+        assert pair["image0"].shape == (S, S) and pair["image0"].std() > 0.02
