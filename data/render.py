@@ -313,6 +313,13 @@ class Renderer:
             raise ValueError(f"supersample must be >= 1, got {supersample}")
         if width < 1 or height < 1:
             raise ValueError(f"image size must be positive, got {size}")
+        # Make this renderer's context current for the draw: another Renderer made (or released) since
+        # would otherwise receive these GL calls (or leave none current: a crash inside the driver).
+        with self.ctx:
+            return self._render(drawables, K, T, width, height, lighting, near, far, background, supersample,
+                                color_only)
+
+    def _render(self, drawables, K, T, width, height, lighting, near, far, background, supersample, color_only):
         if supersample > 1:
             depth, label = (None, None) if color_only else self._pass(
                 drawables, K, T, width, height, lighting, near, far, background, color=False)[1:]

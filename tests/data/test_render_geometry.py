@@ -204,3 +204,19 @@ def test_labels_and_depth_are_cleared_between_renders_and_color_only_gives_the_s
     plain = renderer.render(items, K, T1, (W, H), Lighting())
     np.testing.assert_array_equal(full.label, plain.label)
     np.testing.assert_array_equal(full.depth, plain.depth)
+
+
+def test_a_renderer_keeps_working_beside_another_one_made_and_released(renderer):
+    model = build_object(SPECS[3])
+    items = [Drawable(m, mat, T, 1) for m, mat, T in model.parts]
+    T = _poses(1, 17, 0.5 * np.linalg.norm(model.extent))[0]
+    before = renderer.render(items, K, T, (W, H), Lighting())
+    other = Renderer()  # becomes the current context
+    other_out = other.render(items, K, T, (2 * W, 2 * H), Lighting())
+    between = renderer.render(items, K, T, (W, H), Lighting())  # interleaved with a live second context
+    other.release()  # leaves no context current
+    after = renderer.render(items, K, T, (W, H), Lighting())
+    for out in (between, after):
+        np.testing.assert_array_equal(out.color, before.color)
+        np.testing.assert_array_equal(out.label, before.label)
+    assert other_out.color.shape == (2 * H, 2 * W, 3) and (other_out.label == 1).any()
