@@ -82,8 +82,8 @@ class CaptureConfig:
 PRESETS = {
     # the bundled set's preset: 16 views a turn (22.5 degrees apart) for the SfM, 16 test frames
     "default": CaptureConfig(),
-    # the same images, fewer of them (about half the time): 12 reference views (30 degrees apart, still
-    # several SfM pairs per view within 60 degrees) and 4 test frames (a smoke test of the evaluation)
+    # the same images, half as many (half the time): 12 reference views, 30 degrees apart (wider SfM
+    # baselines than 'default'), and 4 test frames (a smoke test of the evaluation); docs/rendering.md
     "small": CaptureConfig(frames=12, test_frames=4),
     # small and clean: for tests and quick looks
     "tiny": CaptureConfig(frames=4, full_size=(160, 120), crop_size=64, supersample=1, degrade=0.0),
@@ -302,7 +302,7 @@ def _render_timed(spec: ObjectSpec, obj_dir: Path, seed: int, config: CaptureCon
 
 
 def render_set(objects: Sequence[BundledObject], out: str | Path, *, seed: int,
-               config: CaptureConfig = PRESETS["default"], jobs: int | None = None) -> Iterator[tuple]:
+               config: CaptureConfig = PRESETS["default"], jobs: int | None = None) -> Iterator[tuple[BundledObject, dict]]:
     """Render objects into ``out/<dir_name>`` with ``jobs`` processes (None = ``auto_jobs``).
 
     Yields (object, summary dict with 'seconds') in the order of ``objects``, each as soon as it and all

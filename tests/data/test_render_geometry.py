@@ -5,13 +5,13 @@ import numpy as np
 import pytest
 from onepose_jax.data.crop import crop_from_corners
 from onepose_jax.data.objects import ObjectSpec, build_object
+from onepose_jax.data.raycast import raycast_depth
 from onepose_jax.data.render import (
     Drawable,
     Lighting,
     Renderer,
     gl_projection,
     linearize_depth,
-    raycast_depth,
 )
 from onepose_jax.data.scenes import look_at
 

@@ -10,7 +10,8 @@ import pytest
 from onepose_jax.cli.render import run as render_cli
 from onepose_jax.data import onepose as op
 from onepose_jax.data.objects import ObjectSpec, build_object
-from onepose_jax.data.render import Renderer, raycast_depth
+from onepose_jax.data.raycast import raycast_depth
+from onepose_jax.data.render import Renderer
 from onepose_jax.data.synth import DEPTH_SCALE, PRESETS, load_bundled, render_capture
 
 TINY = replace(PRESETS["tiny"], frames=3, occluder_test=False)
