@@ -1,0 +1,194 @@
+"""2D-3D ground truth (SPEC 3) against a literal numpy transcription, the matcher's training samples from a
+rendered capture, the loss falling on a fixed batch, and `onepose train matcher` running."""
+
+import dataclasses
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+from onepose_jax.nets.configs import LOFTR_SFM_TINY, MATCHER_TINY
+from onepose_jax.nets.loftr import LoFTR
+from onepose_jax.nets.matcher import OnePosePlusMatcher
+from onepose_jax.train.config import OptimConfig, TrainConfig
+from onepose_jax.train.loop import Task, train
+from onepose_jax.train.matcher_task import (
+    MatcherSamples,
+    MatcherTaskConfig,
+    init_backbone_from,
+    make_matcher_loss,
+)
+from onepose_jax.train.supervision_3d import Supervision3DConfig, supervision_3d
+
+S = 64
+
+
+def _reference_gt(X, K, T, hw, observed):
+    """SPEC 3 step by step in numpy: project observed points, round to cells, drop outside, np.unique keeps
+    the first point per cell."""
+    h, w = hw
+    pc = X @ T[:3, :3].T + T[:3, 3]
+    p = pc @ K.T
+    p = p[:, :2] / (p[:, 2:] + 1e-6)
+    idx = np.nonzero(observed)[0]
+    corner = np.round(p[idx] / 8) * 8
+    inside = (corner[:, 0] >= 0) & (corner[:, 0] <= w - 1) & (corner[:, 1] >= 0) & (corner[:, 1] <= h - 1)
+    idx, corner = idx[inside], corner[inside]
+    _, first = np.unique(corner, axis=0, return_index=True)
+    conf = np.zeros((len(X), (h // 8) * (w // 8)), bool)
+    fine = {}
+    for k in first:
+        n = idx[k]
+        j = int(corner[k, 1] // 8 * (w // 8) + corner[k, 0] // 8)
+        conf[n, j] = True
+        fine[n] = (p[n] - 8 * np.array([j % (w // 8), j // (w // 8)])) / 2 / 2
+    return conf, fine, p
+
+
+def test_supervision_3d_follows_the_reference_rules():
+    rng = np.random.default_rng(0)
+    hw = (48, 64)
+    K = np.array([[60.0, 0, 31.5], [0, 60.0, 23.5], [0, 0, 1]])
+    a = 0.3
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+    T[:3, 3] = [0.05, -0.02, 1.0]
+    # pixels spread beyond the image (some dropped) and many sharing cells (first one kept)
+    uv = rng.uniform([-12, -12], [76, 60], (150, 2))
+    uv[100:110] = uv[:10] + rng.uniform(-1, 1, (10, 2))  # later duplicates of earlier points' cells
+    z = rng.uniform(0.5, 2.0, 150)
+    Xc = np.concatenate([uv, np.ones((150, 1))], 1) @ np.linalg.inv(K).T * z[:, None]
+    X = (Xc - T[:3, 3]) @ T[:3, :3]
+    observed = rng.random(150) < 0.8
+    valid = np.ones(150, bool)
+    valid[140:] = False  # padding
+    sup = supervision_3d(jnp.asarray(X), jnp.asarray(K), jnp.asarray(T), hw, valid3d=jnp.asarray(valid),
+                         observed=jnp.asarray(observed), config=Supervision3DConfig())
+    conf_ref, fine_ref, p_ref = _reference_gt(X, K, T, hw, observed & valid)
+    conf = np.asarray(sup.conf_matrix_gt)
+    assert conf.shape == (150, 48) and conf.dtype == bool
+    np.testing.assert_array_equal(conf, conf_ref)
+    assert conf.sum() > 20 and conf.sum(1).max() == 1 and conf.sum(0).max() == 1
+    np.testing.assert_array_equal(np.asarray(sup.matched), conf_ref.any(1))
+    np.testing.assert_array_equal(np.asarray(sup.j_ids_gt)[conf_ref.any(1)], conf_ref.argmax(1)[conf_ref.any(1)])
+    np.testing.assert_allclose(np.asarray(sup.kpts2d), p_ref, rtol=1e-5, atol=1e-4)
+    for n, target in fine_ref.items():
+        np.testing.assert_allclose(np.asarray(sup.expec_f_gt)[n], target, atol=1e-4)
+    assert np.abs(np.asarray(sup.expec_f_gt)).max() <= 1.0 + 1e-5  # inside the 5x5 window
+    assert not np.asarray(sup.matched)[140:].any() and not np.asarray(sup.matched)[~observed].any()
+
+
+def test_supervision_3d_drops_points_behind_the_camera_and_checks_shapes():
+    K = jnp.asarray([[50.0, 0, 32], [0, 50.0, 32], [0, 0, 1]])
+    X = jnp.asarray([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]])
+    sup = supervision_3d(X, K, jnp.eye(4), (64, 64))
+    assert np.asarray(sup.matched).tolist() == [True, False]
+    with pytest.raises(ValueError, match=r"keypoints3d must be \[N, 3\]"):
+        supervision_3d(X[:, :2], K, jnp.eye(4), (64, 64))
+    with pytest.raises(ValueError, match="observed must have shape"):
+        supervision_3d(X, K, jnp.eye(4), (64, 64), observed=jnp.ones(3, bool))
+    with pytest.raises(ValueError, match="4x4"):
+        supervision_3d(X, K, jnp.eye(3), (64, 64))
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    """One rendered object (two sequences of 8 frames, clean images) written by data/synth."""
+    from onepose_jax.data.synth import PRESETS, load_bundled, render_capture
+
+    spec = next(o.spec for o in load_bundled().objects if o.spec.name == "cereal")
+    cfg = dataclasses.replace(PRESETS["tiny"], frames=8, full_size=(200, 150), crop_size=96, degrade=0.0)
+    out = tmp_path_factory.mktemp("cap") / "0002-cereal"
+    render_capture(spec, out, seed=3, config=cfg)
+    return out
+
+
+def calibrated_loftr(capture, seed: int = 0) -> LoFTR:
+    """A random tiny LoFTR whose BatchNorm statistics are those of the capture's crops, as a trained network's
+    are (with the initial mean 0 / var 1 the deep features grow so large that the dual softmax saturates
+    below the focal loss's 1e-6 clamp, where it has no gradient)."""
+    import cv2
+    from onepose_jax.data.onepose import read_object
+
+    loftr = LoFTR(LOFTR_SFM_TINY, rngs=nnx.Rngs(seed))
+    seq = read_object(capture).sequence(0)
+    imgs = np.stack([cv2.resize(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE), (S, S)) for p in seq.image_paths])
+    for _, m in loftr.iter_modules():
+        if isinstance(m, nnx.BatchNorm):
+            m.momentum = 0.0  # one pass replaces the running statistics by the batch's
+    loftr.train()
+    loftr.backbone(jnp.asarray(imgs[..., None] / 255.0, jnp.float32))
+    loftr.eval()
+    return loftr
+
+
+TASK = MatcherTaskConfig(loftr="random", size=S, ref_every=2, grid_stride=8, max_points=128, num_fine=16)
+
+
+def test_samples_hold_a_padded_cloud_seen_by_the_query(capture):
+    loftr = LoFTR(LOFTR_SFM_TINY, rngs=nnx.Rngs(0))
+    src = MatcherSamples([capture], loftr, TASK)
+    assert len(src) == 16  # every frame of both sequences is a query
+    b = src.load(np.array([0, 9]), np.zeros((2, 3), np.int64))
+    assert b["image"].shape == (2, S, S) and b["keypoints3d"].shape == (2, 128, 3)
+    assert b["desc3d_coarse"].shape == (2, 128, 96) and b["desc3d_fine"].shape == (2, 128, 32)
+    n = int(b["valid3d"][0].sum())
+    assert 40 < n <= 128 and (b["valid3d"][0] == b["valid3d"][1]).all()
+    assert not b["observed"][:, n:].any() and b["observed"][:, :n].mean() > 0.2
+    # observed points project into the query crop; features are finite and not all equal
+    for k in range(2):
+        X = b["keypoints3d"][k][b["observed"][k]]
+        T, K = b["T_cam_obj"][k], b["K"][k]
+        pc = X @ T[:3, :3].T + T[:3, 3]
+        uv = (pc @ K.T)[:, :2] / (pc @ K.T)[:, 2:]
+        assert (uv > -1).all() and (uv < S).all()
+    assert np.isfinite(b["desc3d_coarse"]).all() and b["desc3d_coarse"][0, :n].std(0).mean() > 0
+
+
+class Fixed:
+    def __init__(self, batch):
+        self.batch = batch
+
+    def __len__(self):
+        return 2
+
+    def load(self, indices, seeds):
+        return {k: v[np.asarray(indices)] for k, v in self.batch.items()}
+
+
+def test_matcher_loss_falls_on_a_fixed_batch(capture, tmp_path):
+    loftr = calibrated_loftr(capture)
+    batch = MatcherSamples([capture], loftr, TASK).load(np.array([1, 12]), np.zeros((2, 3), np.int64))
+    model = OnePosePlusMatcher(MATCHER_TINY, rngs=nnx.Rngs(1))
+    init_backbone_from(model, loftr)
+    np.testing.assert_array_equal(np.asarray(model.backbone.conv1.kernel.get_value()),
+                                  np.asarray(loftr.backbone.conv1.kernel.get_value()))
+    # a low lr: the untrained dual softmax is saturated (most GT entries sit below the 1e-6 clamp, without
+    # gradient), and larger steps sharpen it further before the coarse loss can fall (docs/training.md)
+    tcfg = TrainConfig(optim=OptimConfig(lr=7e-4, schedule="constant", clip_norm=0.5), batch_size=2, max_steps=40,
+                       workdir=str(tmp_path / "run"), log_every=1, ckpt_every=1000, progress=False,
+                       tensorboard=False, async_checkpointing=False)
+    train(model, Task(make_matcher_loss(TASK), Fixed(batch)), tcfg)
+    hist = [json.loads(s) for s in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    hist = [h for h in hist if "loss" in h]
+    first, last = hist[0], hist[-1]
+    assert first["gt_per_query"] > 10
+    assert last["loss"] < 0.88 * first["loss"], (first, last)
+    assert last["loss_c"] < first["loss_c"] - 0.5 and last["loss_f"] < 0.2 * first["loss_f"], (first, last)
+
+
+@pytest.mark.slow
+def test_cli_trains_the_matcher(capture, tmp_path):
+    from onepose_jax.cli.train import run
+
+    work = tmp_path / "m"
+    argv = ["matcher", "--workdir", str(work), "--task.captures", str(capture), "--task.loftr", "random",
+            "--task.size", str(S), "--task.grid-stride", "8", "--task.max-points", "128", "--task.num-fine", "8",
+            "--batch-size", "2", "--max-steps", "2", "--ckpt-every", "1", "--log-every", "1", "--no-tensorboard",
+            "--no-async-checkpointing"]
+    assert run(argv) == 0
+    lines = [json.loads(s) for s in (work / "metrics.jsonl").read_text().splitlines()]
+    assert [ln["step"] for ln in lines if "loss" in ln] == [1, 2]
+    assert all(np.isfinite(ln["loss"]) for ln in lines if "loss" in ln)
+    assert json.loads((work / "config.json").read_text())["extra"]["network"] == "matcher"
