@@ -79,21 +79,28 @@ def pin_threads(n: int | None) -> dict[str, Any]:
     return info
 
 
-def _stats(runs: list[float]) -> dict[str, float]:
-    return {"median": statistics.median(runs), "min": min(runs), "max": max(runs), "runs": runs}
+def _stats(runs: list[float], cpu: list[float]) -> dict[str, Any]:
+    return {"median": statistics.median(runs), "min": min(runs), "max": max(runs), "runs": runs,
+            "cpu_median": statistics.median(cpu), "cpu_runs": cpu}
 
 
 def time_interleaved(fns: dict[str, Callable[[], Any]], repeats: int, warmup: int) -> dict[str, dict]:
-    """Run every fn once per round, `warmup` rounds untimed then `repeats` timed; returns stats per name."""
+    """Run every fn once per round, `warmup` rounds untimed then `repeats` timed; returns stats per name.
+
+    Besides wall time, the process CPU time of each run (all threads: core-seconds, spin-waits included) is
+    recorded: on a shared machine it shows the work done where wall time also shows the waiting for a core.
+    """
     runs = {name: [] for name in fns}
+    cpu = {name: [] for name in fns}
     for r in range(warmup + repeats):
         for name, fn in fns.items():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             fn()
-            dt = time.perf_counter() - t0
+            dt, dc = time.perf_counter() - t0, time.process_time() - c0
             if r >= warmup:
                 runs[name].append(dt)
-    return {name: _stats(v) for name, v in runs.items()}
+                cpu[name].append(dc)
+    return {name: _stats(runs[name], cpu[name]) for name in fns}
 
 
 @dataclass
@@ -116,12 +123,16 @@ def _gflops(flops: float | None, seconds: float) -> float | None:
 
 
 def run_case(case: Case, settings: BenchSettings) -> CaseResult:
-    """Compile, check agreement, time both sides interleaved and (optionally) stage by stage."""
-    ref = case.torch_forward()  # also the first torch warm-up
+    """Compile, check agreement, time both sides interleaved and (optionally) stage by stage.
+
+    Each side runs once untimed first (the reference's match count sizes K; the agreement check), then
+    `settings.warmup` untimed and `settings.repeats` timed rounds.
+    """
+    ref = case.torch_forward()
     case.compile(ref)
     agreement = case.compare(ref)
-    timed = time_interleaved({"torch": case.torch_forward, "ours": case.ours_forward},
-                             settings.repeats, max(settings.warmup - 1, 0) + 1)
+    timed = time_interleaved({"torch": case.torch_forward, "ours": case.ours_forward}, settings.repeats,
+                             settings.warmup)
     t_ours, t_torch = timed["ours"]["median"], timed["torch"]["median"]
     flops = dict(case.flops())
     flops["gflops_per_s_ours_xla"] = _gflops(flops.get("xla"), t_ours)
@@ -175,7 +186,7 @@ def versions() -> dict[str, str]:
 
         got["torch"] = torch.__version__
         info = torch.__config__.parallel_info().splitlines()
-        got["torch_parallel"] = "; ".join(x.strip() for x in info if "backend" in x or "OpenMP" in x or "oneDNN" in x)
+        got["torch_parallel"] = "; ".join(x.strip() for x in info if "OpenMP" in x or "MKL" in x)
     except ImportError:
         pass
     try:
@@ -193,7 +204,8 @@ def format_result(res: CaseResult, machine: dict | None = None) -> str:
     g = lambda x: "n/a" if x is None else f"{x:.0f}"  # noqa: E731
     lines = [
         f"{res.name}: ours {o['median']:.3f} s [{o['min']:.3f}-{o['max']:.3f}]  torch {t['median']:.3f} s "
-        f"[{t['min']:.3f}-{t['max']:.3f}]  ratio {res.ratio:.2f}  compile {res.compile_s:.1f} s",
+        f"[{t['min']:.3f}-{t['max']:.3f}]  ratio {res.ratio:.2f}  compile {res.compile_s:.1f} s  "
+        f"(CPU s: ours {o['cpu_median']:.2f}, torch {t['cpu_median']:.2f}, ratio {o['cpu_median'] / t['cpu_median']:.2f})",
         f"  GFLOP/s ours {g(f.get('gflops_per_s_ours_analytic'))} (analytic {f.get('analytic_ours', 0) / 1e9:.1f} "
         f"GFLOP; XLA {g(f.get('gflops_per_s_ours_xla'))} of {(f.get('xla') or 0) / 1e9:.1f}), torch "
         f"{g(f.get('gflops_per_s_torch_analytic'))}" + (f", peak est. {machine['peak_gflops_fp32']:.0f}" if machine else ""),
@@ -208,14 +220,15 @@ def format_result(res: CaseResult, machine: dict | None = None) -> str:
 def markdown_table(out: dict) -> str:
     """The results of `run_benchmarks` as a markdown table (times in seconds, medians)."""
     peak = out["machine"]["peak_gflops_fp32"]
-    rows = ["| case | ours | torch | ours/torch | compile | K | matches (torch/ours) | conf max diff | "
-            "GFLOP (analytic) | ours GFLOP/s | % of peak |", "|" + " --- |" * 11]
+    rows = ["| case | ours (s) | torch (s) | ours/torch | CPU-time ratio | compile (s) | K | matches (torch/ours) | "
+            "conf max diff | GFLOP (analytic) | ours GFLOP/s | % of peak |", "|" + " --- |" * 12]
     for r in out["results"]:
         o, t, f, a = r["ours"], r["torch"], r["flops"], r["agreement"]
         gps = f.get("gflops_per_s_ours_analytic") or 0.0
         rows.append(
             f"| {r['name']} | {o['median']:.3f} ({o['min']:.2f}-{o['max']:.2f}) | {t['median']:.3f} "
-            f"({t['min']:.2f}-{t['max']:.2f}) | {r['ratio']:.2f} | {r['compile_s']:.1f} | {a['slots_K']} | "
+            f"({t['min']:.2f}-{t['max']:.2f}) | {r['ratio']:.2f} | {o['cpu_median'] / t['cpu_median']:.2f} | "
+            f"{r['compile_s']:.1f} | {a['slots_K']} | "
             f"{a['matches_torch']}/{a['matches_ours']}{'' if a['same_match_set'] else ' (sets differ)'} | "
             f"{a['conf_max_abs_diff']:.1e} | {f['analytic_ours'] / 1e9:.1f} | {gps:.0f} | {100 * gps / peak:.0f} |")
     return "\n".join(rows)

@@ -56,7 +56,7 @@ def test_image(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
 
 def _bf16_matmuls(model: nnx.Module) -> None:
     """Mixed precision: every Conv / Linear computes in bfloat16 (inputs and kernels cast per call)."""
-    for _, mod in model.iter_modules():
+    for _, mod in nnx.iter_modules(model):
         if isinstance(mod, (nnx.Conv, nnx.Linear)):
             mod.dtype = jnp.bfloat16
 

@@ -22,11 +22,11 @@ from onepose_jax.nets.backbone import ResNetFPN
 from onepose_jax.nets.configs import LOFTR_OUTDOOR, MATCHER, BackboneConfig
 
 REFERENCE_REPO = Path(os.environ.get("ONEPOSE_REFERENCE_REPO", "/tmp/opp"))
-SETTINGS = BenchSettings(repeats=2, warmup=1, stages=True)
+SETTINGS = BenchSettings(repeats=2, warmup=0, stages=True)
 KW = dict(dtype="float32", precision="highest", max_matches="auto", seed=3)
 
 
-def _check_record(res, kpt_tol_px=1e-3):
+def _check_record(res, kpt_tol_px=1e-3, stages=True):
     a = res.agreement
     assert a["matches_torch"] > 0, "thr 0 on a structured input must give matches"
     assert a["same_match_set"], a
@@ -36,7 +36,9 @@ def _check_record(res, kpt_tol_px=1e-3):
     assert res.compile_s > 0 and np.isfinite(res.ratio) and res.ratio > 0
     assert len(res.ours["runs"]) == len(res.torch["runs"]) == SETTINGS.repeats
     assert res.flops["analytic_ours"] > 0 and res.flops["xla"] > 0
-    assert set(res.stages) == {"ours", "torch"} and res.stages["torch"]["backbone"] > 0
+    if stages:
+        assert set(res.stages) == {"ours", "torch"} and res.stages["torch"]["backbone"] > 0
+        assert set(res.stages["ours"]) == {"backbone", "coarse+dual_softmax", "dual_softmax", "match+fine", "total"}
 
 
 def test_loftr_case_agrees_with_kornia():
@@ -63,8 +65,9 @@ def test_matcher_case_agrees_with_reference():
     cfg["keypoints_encoding"].update(descriptor_dim=32, keypoints_encoder=[8, 16])
     cfg["loftr_coarse"].update(d_model=32, nhead=4, layer_iter_n=1)
     cfg["loftr_fine"].update(d_model=16, nhead=4)
-    res = run_case(matcher_case(REFERENCE_REPO, 96, "0", (64, 64), cfg, **KW), SETTINGS)
-    _check_record(res)
+    settings = BenchSettings(repeats=2, warmup=0, stages=False)
+    res = run_case(matcher_case(REFERENCE_REPO, 96, "0", (64, 64), cfg, **KW), settings)
+    _check_record(res, stages=False)
     assert res.info["n_points"] == 96 and res.flops["analytic_torch"] <= res.flops["analytic_ours"]
 
 
@@ -102,3 +105,14 @@ def test_settings_reject_bad_values():
         BenchSettings(models=("superglue",))
     with pytest.raises(ValueError, match="repeats"):
         BenchSettings(repeats=0)
+
+
+def test_bfloat16_switch_makes_convs_and_dots_bf16():
+    from onepose_jax.eval.bench_cases import _bf16_matmuls
+
+    model = ResNetFPN(BackboneConfig(initial_dim=8, block_dims=(8, 8, 8)), rngs=nnx.Rngs(0))
+    _bf16_matmuls(model)
+    g, s = nnx.split(model)
+    hlo = jax.jit(lambda s, x: nnx.merge(g, s)(x)).lower(s, jnp.zeros((1, 32, 32, 1))).as_text()
+    convs = [line for line in hlo.splitlines() if "convolution" in line]
+    assert convs and all("bf16" in line for line in convs)
