@@ -138,7 +138,7 @@ def _build_matcher(args):
     config = _preset(args.preset)
     model = OnePosePlusMatcher(config, rngs=nnx.Rngs(args.train.seed))
     loftr = load_feature_loftr(args.task.loftr, args.task.loftr_preset, args.train.seed)
-    if args.task.init_backbone and loftr.config.backbone == config.backbone:
+    if args.task.init_backbone:
         init_backbone_from(model, loftr)  # OnePose++ starts its backbone from the SfM LoFTR (SPEC 3)
     task = Task(make_matcher_loss(args.task), make_matcher_data(args.task, loftr), None)
     cfg = dataclasses.replace(args.train, val_every=0, best_metric=None)
