@@ -229,6 +229,7 @@ def markdown_table(out: dict) -> str:
             f"| {r['name']} | {o['median']:.3f} ({o['min']:.2f}-{o['max']:.2f}) | {t['median']:.3f} "
             f"({t['min']:.2f}-{t['max']:.2f}) | {r['ratio']:.2f} | {o['cpu_median'] / t['cpu_median']:.2f} | "
             f"{r['compile_s']:.1f} | {a['slots_K']} | "
-            f"{a['matches_torch']}/{a['matches_ours']}{'' if a['same_match_set'] else ' (sets differ)'} | "
+            f"{a['matches_torch']}/{a['matches_ours']}"
+            f"{'' if a['same_match_set'] else ' (' + str(a.get('matches_common')) + ' common)'} | "
             f"{a['conf_max_abs_diff']:.1e} | {f['analytic_ours'] / 1e9:.1f} | {gps:.0f} | {100 * gps / peak:.0f} |")
     return "\n".join(rows)

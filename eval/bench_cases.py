@@ -81,6 +81,22 @@ def _median_time(fn, repeats: int, warmup: int) -> float:
     return statistics.median(runs)
 
 
+def _agreement(out_i, out_j, out_kpts, n_ours: int, k: int, ref_i, ref_j, ref_kpts, conf_o, conf_t) -> dict:
+    """Conf matrix max |diff|, match counts, the matches (i, j) both sides found, keypoint max |diff| over them."""
+    n = min(n_ours, k)
+    pairs_o = {(int(a), int(b)): r for r, (a, b) in enumerate(zip(out_i[:n], out_j[:n], strict=True))}
+    common = [(pairs_o[(int(a), int(b))], r) for r, (a, b) in enumerate(zip(ref_i, ref_j, strict=True))
+              if (int(a), int(b)) in pairs_o]
+    kdiff = None
+    if common:
+        ro, rt = (np.asarray(x) for x in zip(*common, strict=True))
+        kdiff = float(np.abs(np.asarray(out_kpts)[ro] - np.asarray(ref_kpts)[rt]).max())
+    return {"conf_max_abs_diff": float(np.abs(np.asarray(conf_o, np.float32) - conf_t).max()),
+            "conf_max": float(conf_t.max()), "matches_torch": len(ref_i), "matches_ours": n_ours,
+            "matches_common": len(common), "same_match_set": n_ours == len(ref_i) == len(common),
+            "kpts_max_diff_px": kdiff, "slots_K": k}
+
+
 class _StageClock:
     """Forward pre/post hooks on named torch submodules: seconds spent in each group during one forward."""
 
@@ -217,18 +233,9 @@ class MatcherCase(Case):
 
     def compare(self, ref) -> dict:
         out = self.ours_forward()
-        conf_t = ref["conf_matrix"][0].numpy()
-        conf_o = np.asarray(out.conf_matrix[0], np.float32)
-        i_t, j_t = ref["i_ids"].numpy(), ref["j_ids"].numpy()
-        n_o = int(out.num[0])
-        n = min(n_o, self.k)
-        same = n_o == len(i_t) and np.array_equal(np.asarray(out.i_ids[0, :n]), i_t) and \
-            np.array_equal(np.asarray(out.j_ids[0, :n]), j_t)
-        kdiff = float(np.abs(np.asarray(out.mkpts_query_f[0, :n]) - ref["mkpts_query_f"].numpy()).max()) \
-            if same and n else None
-        return {"conf_max_abs_diff": float(np.abs(conf_o - conf_t).max()), "conf_max": float(conf_t.max()),
-                "matches_torch": len(i_t), "matches_ours": n_o, "same_match_set": bool(same),
-                "kpts_max_diff_px": kdiff, "slots_K": self.k}
+        return _agreement(np.asarray(out.i_ids[0]), np.asarray(out.j_ids[0]), out.mkpts_query_f[0], int(out.num[0]),
+                          self.k, ref["i_ids"].numpy(), ref["j_ids"].numpy(), ref["mkpts_query_f"].numpy(),
+                          out.conf_matrix[0], ref["conf_matrix"][0].numpy())
 
     def flops(self) -> dict:
         ours = bench_flops.matcher_flops(self.config, *self.hw, self.n, self.k)
@@ -331,16 +338,9 @@ class LoFTRCase(Case):
 
     def compare(self, ref) -> dict:
         out = self.ours_forward()
-        conf_t = ref["conf_matrix"][0].numpy()
-        i_t, j_t = ref["i_ids"].numpy(), ref["j_ids"].numpy()
-        n_o = int(out.num[0])
-        n = min(n_o, self.k)
-        same = n_o == len(i_t) and np.array_equal(np.asarray(out.i_ids[0, :n]), i_t) and \
-            np.array_equal(np.asarray(out.j_ids[0, :n]), j_t)
-        kdiff = float(np.abs(np.asarray(out.mkpts1_f[0, :n]) - ref["keypoints1"].numpy()).max()) if same and n else None
-        return {"conf_max_abs_diff": float(np.abs(np.asarray(out.conf_matrix[0], np.float32) - conf_t).max()),
-                "conf_max": float(conf_t.max()), "matches_torch": len(i_t), "matches_ours": n_o,
-                "same_match_set": bool(same), "kpts_max_diff_px": kdiff, "slots_K": self.k}
+        return _agreement(np.asarray(out.i_ids[0]), np.asarray(out.j_ids[0]), out.mkpts1_f[0], int(out.num[0]), self.k,
+                          ref["i_ids"].numpy(), ref["j_ids"].numpy(), ref["keypoints1"].numpy(),
+                          out.conf_matrix[0], ref["conf_matrix"][0].numpy())
 
     def flops(self) -> dict:
         ours = bench_flops.loftr_flops(self.config, *self.hw, self.k)

@@ -29,7 +29,7 @@ KW = dict(dtype="float32", precision="highest", max_matches="auto", seed=3)
 def _check_record(res, kpt_tol_px=1e-3, stages=True):
     a = res.agreement
     assert a["matches_torch"] > 0, "thr 0 on a structured input must give matches"
-    assert a["same_match_set"], a
+    assert a["same_match_set"] and a["matches_common"] == a["matches_torch"], a
     assert a["slots_K"] >= a["matches_torch"]
     assert a["conf_max_abs_diff"] <= 1e-4 * max(a["conf_max"], 1.0)
     assert a["kpts_max_diff_px"] <= kpt_tol_px
