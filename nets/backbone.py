@@ -50,10 +50,12 @@ def upsample2x_align_corners(x: jax.Array) -> jax.Array:
         m = 2 * n
         if n == 1:
             return jnp.repeat(a, 2, axis=axis)
-        src = jnp.arange(m, dtype=jnp.float32) * (jnp.float32(n - 1) / jnp.float32(m - 1))
+        # positions in at least float32 (float64 when the maps are: the float64 parity run), never bf16
+        pos = jnp.promote_types(a.dtype, jnp.float32)
+        src = jnp.arange(m, dtype=pos) * (jnp.asarray(n - 1, pos) / jnp.asarray(m - 1, pos))
         i0 = jnp.clip(jnp.floor(src).astype(jnp.int32), 0, n - 1)
         i1 = jnp.minimum(i0 + 1, n - 1)
-        w1 = src - i0.astype(jnp.float32)
+        w1 = src - i0.astype(pos)
         shape = [1] * a.ndim
         shape[axis] = m
         w1 = w1.reshape(shape).astype(a.dtype)

@@ -125,7 +125,9 @@ class OnePosePlusMatcher(nnx.Module):
 
     def encode_points(self, keypoints3d, desc3d_coarse, valid3d=None):
         """desc3d_coarse [B, N, Cc] + xyz MLP of the normalised keypoints3d [B, N, 3] (SPEC 1.5)."""
-        kpts_n = normalize_keypoints_3d(keypoints3d.astype(jnp.float32), valid3d)
+        # at least float32 (float64 in a float64 run) whatever dtype the points arrive in
+        kpts_n = normalize_keypoints_3d(keypoints3d.astype(jnp.promote_types(desc3d_coarse.dtype, jnp.float32)),
+                                        valid3d)
         return desc3d_coarse + self.kpt_3d_pos_encoding(kpts_n)
 
     def coarse(self, coarse_map, desc3d, valid3d=None) -> MatcherCoarseStage:
