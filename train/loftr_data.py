@@ -39,10 +39,10 @@ from onepose_jax.data.crop import (
     crop_intrinsics,
 )
 from onepose_jax.data.onepose import COLOR, CaptureError, read_sequence
+from onepose_jax.data.synth import DEPTH_SCALE  # depth PNG units per metre, as the renderer writes them
 from onepose_jax.train.augment import DEFAULT as DEFAULT_AUGMENT
 from onepose_jax.train.augment import AugmentConfig, augment_pair
 
-DEPTH_SCALE = 10000.0  # depth PNG units per metre (data/synth.py: 0.1 mm)
 PLANE_DEPTH = 1.0  # depth of the plane of homography pairs in camera 0 (any positive value: t = 0)
 #: skimage.data photographs for training homographies / held out for evaluation (licences: docs/match_quality.md)
 TRAIN_PHOTOS = ("astronaut", "brick", "grass", "gravel", "rocket", "hubble_deep_field")
