@@ -15,7 +15,6 @@ from __future__ import annotations
 import io
 import os
 import re
-import tempfile
 import warnings
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -23,6 +22,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from onepose_jax.data.atomic import atomic_write_bytes  # re-exported: op.atomic_write_bytes
 
 BOX_FILE = "box3d_corners.txt"
 COLOR, INTRIN_CROP, POSES = "color", "intrin_ba", "poses_ba"
@@ -137,21 +137,6 @@ def check_image_file(path: Path, decode: bool = False) -> None:
 
 
 # -------------------------------------------------------------------------------------------------- writing
-
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to a temporary file beside ``path``, then rename it over ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _atomic_savetxt(path: Path, array: np.ndarray) -> None:

@@ -363,7 +363,7 @@ def evaluate_matchers(matchers: Mapping[str, Matcher], pair_sets: Mapping[str, S
             results[name][set_name] = summarize(recs, config)
     report = {"protocol": asdict(config), "results": results, "per_pair": per_pair}
     if out_json is not None:
-        from onepose_jax.data.onepose import atomic_write_bytes
+        from onepose_jax.data.atomic import atomic_write_bytes
 
         text = json.dumps(_jsonable(report), indent=1, sort_keys=True, allow_nan=False)
         atomic_write_bytes(out_json, (text + "\n").encode())

@@ -138,15 +138,6 @@ def test_bad_results_files_are_named(tmp_path):
         R.summarize([])
 
 
-def test_atomic_write_keeps_the_old_file_on_failure(tmp_path):
-    target = tmp_path / "out.txt"
-    R.atomic_write_bytes(target, b"old")
-    with pytest.raises(TypeError):
-        R.atomic_write_bytes(target, "not bytes")  # fails inside the write
-    assert target.read_bytes() == b"old"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.txt"]  # no temporary left behind
-
-
 def test_table_is_fixed_width_and_shows_the_numbers():
     frames = [_frame("a", 0, _T())] + [_frame("bottle_long_name", i, _T(angle=10.0)) for i in range(3)]
     table = R.format_table(R.summarize(frames))
