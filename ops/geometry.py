@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
+from onepose_jax.data.validate import check_pose  # pure numpy: no import cycle
 
 # ----------------------------------------------------------------------------------------------- SE(3)
 
@@ -192,23 +193,10 @@ def assert_rigid(
 ) -> Float[np.ndarray, "4 4"]:
     """Return `T` as a float64 numpy `[4, 4]` array or raise ValueError saying what is wrong with it.
 
-    For data readers: `name` should say where the matrix came from (e.g. the file path).
+    For data readers: `name` should say where the matrix came from (e.g. the file path). The checks and
+    messages are `data.validate.check_pose`'s (the one implementation), raised as plain ValueError.
     """
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4):
-        raise ValueError(f"{name}: expected a 4x4 rigid transform, got shape {T.shape}")
-    if not np.all(np.isfinite(T)):
-        raise ValueError(f"{name}: transform has non-finite entries:\n{T}")
-    if np.max(np.abs(T[3] - [0.0, 0.0, 0.0, 1.0])) > tol:
-        raise ValueError(f"{name}: last row must be [0, 0, 0, 1], got {T[3].tolist()}")
-    R = T[:3, :3]
-    dev = np.max(np.abs(R.T @ R - np.eye(3)))
-    if dev > tol:
-        raise ValueError(f"{name}: rotation block is not orthonormal (max |R^T R - I| = {dev:.3g} > {tol:g})")
-    det = float(np.linalg.det(R))
-    if abs(det - 1.0) > tol:
-        raise ValueError(f"{name}: rotation block has determinant {det:.6g}, expected +1 (a reflection?)")
-    return T
+    return check_pose(T, name, tol, error=ValueError)
 
 
 # ------------------------------------------------------------------------------ rotation parametrisations

@@ -1,0 +1,105 @@
+"""Validation of capture inputs (intrinsics, rigid poses, box corners, image files) and natural sort.
+
+Pure numpy (plus a cv2 decode in ``check_image_file``); every error names the file or argument it is about.
+``data/onepose.py`` re-exports these names, so ``op.CaptureError``, ``op.check_pose``, ... keep working.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterable
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+#: Max |R R^T - I| and |det R - 1| accepted for a rigid pose (float32-saved poses pass; a scaled one does not).
+RIGID_TOL = 1e-4
+
+
+class CaptureError(ValueError):
+    """A capture file is missing, unreadable or inconsistent; the message names the file and the problem."""
+
+
+def natural_key(name: str) -> tuple:
+    """Sort key ordering digit runs by value ("2.png" < "10.png"), ties broken by the plain string."""
+    parts = re.split(r"(\d+)", name)
+    # re.split with one group alternates text, digits, text, ...: position parity gives the type
+    return tuple(int(p) if i % 2 else p for i, p in enumerate(parts)) + (name,)
+
+
+def natural_sorted(names: Iterable[str]) -> list[str]:
+    """``names`` in natural order."""
+    return sorted(names, key=natural_key)
+
+
+# ----------------------------------------------------------------------------------------------- validation
+
+
+def check_intrinsics(K: np.ndarray, where: str | Path) -> np.ndarray:
+    """K [3, 3] float64 with positive focal lengths and last row (0, 0, 1), else CaptureError naming ``where``."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise CaptureError(f"{where}: intrinsics must be 3x3, got shape {K.shape}")
+    if not np.all(np.isfinite(K)):
+        raise CaptureError(f"{where}: intrinsics contain non-finite values")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise CaptureError(f"{where}: non-positive focal length fx={K[0, 0]}, fy={K[1, 1]}")
+    if np.abs(K[2] - [0.0, 0.0, 1.0]).max() > 1e-9 or abs(K[1, 0]) > 1e-9:
+        raise CaptureError(f"{where}: not an upper-triangular camera matrix with last row 0 0 1: {K.tolist()}")
+    return K
+
+
+def check_pose(
+    T: np.ndarray, where: str | Path, tol: float = RIGID_TOL, *, error: type[ValueError] = CaptureError
+) -> np.ndarray:
+    """T [4, 4] float64 rigid (orthonormal R, det +1, last row 0 0 0 1), else ``error`` naming ``where``.
+
+    The project's one rigidity check with messages (`ops.geometry.assert_rigid` calls it with ValueError);
+    each condition holds to within ``tol`` entry-wise.
+    """
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise error(f"{where}: expected a 4x4 rigid transform, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise error(f"{where}: pose has non-finite entries")
+    if np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > tol:
+        raise error(f"{where}: pose last row must be 0 0 0 1, got {T[3].tolist()}")
+    R = T[:3, :3]
+    ortho = np.abs(R @ R.T - np.eye(3)).max()
+    if ortho > tol:
+        raise error(f"{where}: rotation is not orthonormal (max |R R^T - I| = {ortho:.3g} > {tol:g})")
+    det = np.linalg.det(R)
+    if abs(det - 1.0) > tol:
+        raise error(f"{where}: rotation has determinant {det:.6g}, not +1 (a reflection?)")
+    return T
+
+
+def check_box_corners(corners: np.ndarray, where: str | Path) -> np.ndarray:
+    """Box corners [8, 3] float64 (finite), else CaptureError naming ``where``."""
+    c = np.asarray(corners, dtype=np.float64)
+    if c.shape != (8, 3):
+        raise CaptureError(f"{where}: box corners must be 8x3, got shape {c.shape}")
+    if not np.all(np.isfinite(c)):
+        raise CaptureError(f"{where}: box corners contain non-finite values")
+    return c
+
+
+_PNG_SIG = b"\x89PNG\r\n\x1a\n"
+
+
+def check_image_file(path: Path, decode: bool = False) -> None:
+    """CaptureError unless ``path`` is a PNG/JPEG (header check, or a full decode when ``decode``)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(24)
+    except OSError as e:
+        raise CaptureError(f"{path}: cannot read image: {e}") from None
+    is_png = head[:8] == _PNG_SIG and head[12:16] == b"IHDR"
+    is_jpg = head[:3] == b"\xff\xd8\xff"
+    if not (is_png or is_jpg):
+        raise CaptureError(f"{path}: not a PNG or JPEG image (bad header)")
+    if is_png and (int.from_bytes(head[16:20], "big") == 0 or int.from_bytes(head[20:24], "big") == 0):
+        raise CaptureError(f"{path}: PNG header gives an empty image")
+    if decode and cv2.imread(str(path), cv2.IMREAD_UNCHANGED) is None:
+        raise CaptureError(f"{path}: image cannot be decoded (truncated or corrupt)")
