@@ -36,13 +36,19 @@ def natural_sorted(names: Iterable[str]) -> list[str]:
 # ----------------------------------------------------------------------------------------------- validation
 
 
+def _finite_matrix(x: np.ndarray, shape: tuple[int, int], where: str | Path, what: str) -> np.ndarray:
+    """``x`` as float64 of ``shape`` with finite entries, else CaptureError naming ``where`` and ``what``."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.shape != shape:
+        raise CaptureError(f"{where}: {what} must be {shape[0]}x{shape[1]}, got shape {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise CaptureError(f"{where}: {what} contain non-finite values")
+    return x
+
+
 def check_intrinsics(K: np.ndarray, where: str | Path) -> np.ndarray:
     """K [3, 3] float64 with positive focal lengths and last row (0, 0, 1), else CaptureError naming ``where``."""
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3):
-        raise CaptureError(f"{where}: intrinsics must be 3x3, got shape {K.shape}")
-    if not np.all(np.isfinite(K)):
-        raise CaptureError(f"{where}: intrinsics contain non-finite values")
+    K = _finite_matrix(K, (3, 3), where, "intrinsics")
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise CaptureError(f"{where}: non-positive focal length fx={K[0, 0]}, fy={K[1, 1]}")
     if np.abs(K[2] - [0.0, 0.0, 1.0]).max() > 1e-9 or abs(K[1, 0]) > 1e-9:
@@ -77,12 +83,7 @@ def check_pose(
 
 def check_box_corners(corners: np.ndarray, where: str | Path) -> np.ndarray:
     """Box corners [8, 3] float64 (finite), else CaptureError naming ``where``."""
-    c = np.asarray(corners, dtype=np.float64)
-    if c.shape != (8, 3):
-        raise CaptureError(f"{where}: box corners must be 8x3, got shape {c.shape}")
-    if not np.all(np.isfinite(c)):
-        raise CaptureError(f"{where}: box corners contain non-finite values")
-    return c
+    return _finite_matrix(corners, (8, 3), where, "box corners")
 
 
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
