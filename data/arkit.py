@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 from onepose_jax.data import onepose as op
 from onepose_jax.data.crop import ONEPOSE_CROP, crop_from_corners
+from onepose_jax.data.pinhole import project_points  # also arkit.project_points, as before
 
 #: ARKit cameras look down -z with y up; OpenCV looks down +z with y down (``R @ diag(1, -1, -1)``).
 ARKIT_TO_OPENCV = np.diag([1.0, -1.0, -1.0])
@@ -189,13 +190,6 @@ def iter_frames(source: str | Path) -> Iterator[tuple[int, np.ndarray]]:
         cap.release()
     if k == 0:
         raise op.CaptureError(f"{src}: video has no decodable frames")
-
-
-def project_points(K: np.ndarray, T_cam_obj: np.ndarray, X: np.ndarray) -> np.ndarray:
-    """Pixels [n, 2] of object points X [n, 3] under T_cam_obj [4, 4] and K [3, 3] (``reproj``'s order)."""
-    K_homo = np.concatenate([np.asarray(K, np.float64), np.zeros((3, 1))], axis=1)
-    x = (K_homo @ T_cam_obj) @ np.concatenate([X, np.ones((len(X), 1))], axis=1).T
-    return (x[:2] / x[2:]).T
 
 
 def write_full_frame(

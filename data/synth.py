@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .objects import ObjectModel, ObjectSpec, build_object
+from .pinhole import project_points
 from .render import Drawable, Renderer
 from .scenes import (
     BACKGROUNDS,
@@ -110,11 +111,9 @@ def full_intrinsics(config: CaptureConfig) -> np.ndarray:
 
 def project(K: np.ndarray, T_cam_obj: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Pixels [n,2] of object points [n,3] seen by camera K [3,3] at pose T_cam_obj [4,4]."""
-    X = points @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
-    if np.any(X[:, 2] <= 0):
+    if np.any(points @ T_cam_obj[2, :3] + T_cam_obj[2, 3] <= 0):
         raise ValueError("a point lies behind the camera")
-    x = X @ K.T
-    return x[:, :2] / x[:, 2:]
+    return project_points(K, T_cam_obj, points)
 
 
 def plan_sequences(spec: ObjectSpec, seed: int) -> list[SequencePlan]:

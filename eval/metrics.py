@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import trimesh
+from onepose_jax.data.pinhole import project_points
 from scipy.spatial import cKDTree
 
 # Length units the reference accepts for poses (`metric_utils.py:query_pose_error`), as cm per unit.
@@ -142,8 +143,7 @@ def project(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3):
         raise ValueError(f"intrinsics K must be 3x3, got shape {K.shape}")
-    uvw = np.asarray(points_cam, np.float64) @ K.T
-    return uvw[:, :2] / uvw[:, 2:3]
+    return project_points(K, np.eye(4), points_cam)  # camera frame: identity pose
 
 
 def proj2d_error(points: np.ndarray, T_est: np.ndarray | None, T_gt: np.ndarray, K_full: np.ndarray) -> float:
