@@ -85,6 +85,20 @@ class CoarseMatchingConfig:
     border_top_left_only: bool = False
 
 
+def _check_matcher_widths(cfg: LoFTRConfig | MatcherConfig) -> None:
+    """The transformers' widths must match the backbone's outputs and the fine window must be odd."""
+    if cfg.coarse.d_model != cfg.backbone.coarse_dim:
+        raise ValueError(
+            f"coarse.d_model ({cfg.coarse.d_model}) must equal backbone.block_dims[2] ({cfg.backbone.coarse_dim})"
+        )
+    if cfg.fine.d_model != cfg.backbone.fine_dim:
+        raise ValueError(
+            f"fine.d_model ({cfg.fine.d_model}) must equal backbone.block_dims[0] ({cfg.backbone.fine_dim})"
+        )
+    if cfg.fine_window_size % 2 != 1:
+        raise ValueError(f"fine_window_size must be odd, got {cfg.fine_window_size}")
+
+
 @dataclass(frozen=True)
 class LoFTRConfig:
     """LoFTR 2D-2D matcher (SPEC 2.0)."""
@@ -98,16 +112,7 @@ class LoFTRConfig:
     fine: TransformerConfig = TransformerConfig(128, 8, ("self", "cross"))
 
     def __post_init__(self):
-        if self.coarse.d_model != self.backbone.coarse_dim:
-            raise ValueError(
-                f"coarse.d_model ({self.coarse.d_model}) must equal backbone.block_dims[2] ({self.backbone.coarse_dim})"
-            )
-        if self.fine.d_model != self.backbone.fine_dim:
-            raise ValueError(
-                f"fine.d_model ({self.fine.d_model}) must equal backbone.block_dims[0] ({self.backbone.fine_dim})"
-            )
-        if self.fine_window_size % 2 != 1:
-            raise ValueError(f"fine_window_size must be odd, got {self.fine_window_size}")
+        _check_matcher_widths(self)
 
 
 @dataclass(frozen=True)
@@ -125,16 +130,7 @@ class MatcherConfig:
     fine: TransformerConfig = TransformerConfig(128, 8, ("self", "cross"))
 
     def __post_init__(self):
-        if self.coarse.d_model != self.backbone.coarse_dim:
-            raise ValueError(
-                f"coarse.d_model ({self.coarse.d_model}) must equal backbone.block_dims[2] ({self.backbone.coarse_dim})"
-            )
-        if self.fine.d_model != self.backbone.fine_dim:
-            raise ValueError(
-                f"fine.d_model ({self.fine.d_model}) must equal backbone.block_dims[0] ({self.backbone.fine_dim})"
-            )
-        if self.fine_window_size % 2 != 1:
-            raise ValueError(f"fine_window_size must be odd, got {self.fine_window_size}")
+        _check_matcher_widths(self)
 
     @property
     def descriptor_dim(self) -> int:
