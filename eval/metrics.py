@@ -293,10 +293,7 @@ def point_cloud_accuracy(
 
     An empty reconstruction has accuracy 0 at every threshold (nothing reconstructed is not accurate).
     """
-    dist_mm = point_mesh_distance(points, mesh) * 1000.0
-    if len(dist_mm) == 0:
-        return {float(k): 0.0 for k in thresholds_mm}
-    return {float(k): float(np.mean(dist_mm < k)) for k in thresholds_mm}
+    return _fraction_within(point_mesh_distance(points, mesh) * 1000.0, thresholds_mm)
 
 
 def point_cloud_completeness(
@@ -314,9 +311,15 @@ def point_cloud_completeness(
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must be [N, 3], got shape {points.shape}")
     if len(points) == 0:
-        return {float(k): 0.0 for k in thresholds_mm}
+        return _fraction_within(np.zeros(0), thresholds_mm)
     samples = sample_surface(mesh, num_samples, seed=seed)
-    dist_mm = cKDTree(points).query(samples, k=1)[0] * 1000.0
+    return _fraction_within(cKDTree(points).query(samples, k=1)[0] * 1000.0, thresholds_mm)
+
+
+def _fraction_within(dist_mm: np.ndarray, thresholds_mm: Sequence[float]) -> dict[float, float]:
+    """Fraction of distances [M] (mm) below each threshold, strictly; 0 at every threshold when M = 0."""
+    if len(dist_mm) == 0:
+        return {float(k): 0.0 for k in thresholds_mm}
     return {float(k): float(np.mean(dist_mm < k)) for k in thresholds_mm}
 
 
