@@ -1,5 +1,6 @@
-"""Test-wide settings: float32 at highest matmul precision, and where the parity fixtures live."""
+"""Test-wide settings: float32 at highest matmul precision, where the parity fixtures live, a shared rendered capture."""
 
+import dataclasses
 import os
 from pathlib import Path
 
@@ -19,3 +20,18 @@ def parity_dir() -> Path:
     if not (PARITY_DIR / "README.md").exists():
         pytest.skip(f"parity fixtures not found at {PARITY_DIR} (set ONEPOSE_PARITY_DIR)")
     return PARITY_DIR
+
+
+@pytest.fixture(scope="session")
+def cereal_capture(tmp_path_factory) -> Path:
+    """One rendered object folder (two sequences of 16 frames, clean images) written by data/synth; read-only.
+
+    Shared by the LoFTR pair and matching-quality tests, so the object is rendered once per session.
+    """
+    from onepose_jax.data.synth import PRESETS, load_bundled, render_capture
+
+    spec = next(o.spec for o in load_bundled().objects if o.spec.name == "cereal")
+    cfg = dataclasses.replace(PRESETS["tiny"], frames=16, full_size=(200, 150), crop_size=96, degrade=0.0)
+    out = tmp_path_factory.mktemp("cap") / "0002-cereal"
+    render_capture(spec, out, seed=3, config=cfg)
+    return out

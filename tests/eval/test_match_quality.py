@@ -28,20 +28,8 @@ from scipy.spatial.transform import Rotation
 
 
 @pytest.fixture(scope="module")
-def capture(tmp_path_factory):
-    """One rendered object (two sequences of 16 frames, clean images) written by data/synth."""
-    from onepose_jax.data.synth import PRESETS, load_bundled, render_capture
-
-    spec = next(o.spec for o in load_bundled().objects if o.spec.name == "cereal")
-    cfg = dataclasses.replace(PRESETS["tiny"], frames=16, full_size=(200, 150), crop_size=96, degrade=0.0)
-    out = tmp_path_factory.mktemp("cap") / "0002-cereal"
-    render_capture(spec, out, seed=3, config=cfg)
-    return out
-
-
-@pytest.fixture(scope="module")
-def rendered(capture):
-    return heldout_pairs([capture], 3, seed=0, size=64)
+def rendered(cereal_capture):
+    return heldout_pairs([cereal_capture], 3, seed=0, size=64)
 
 
 _gt = jax.jit(functools.partial(coarse_supervision,
@@ -57,11 +45,11 @@ def _supervision_oracle(pair):
     return lambda a, b: (grid[m], np.asarray(sup.w_kpts0)[m], np.ones(int(m.sum())))
 
 
-def test_heldout_pairs_are_rendered_and_in_the_angle_range(rendered, capture):
+def test_heldout_pairs_are_rendered_and_in_the_angle_range(rendered, cereal_capture):
     for p in rendered:
         assert not p["is_homography"]
         assert 10.0 <= rotation_angle_deg(p["T_cam0_obj"], p["T_cam1_obj"]) <= 40.0
-    again = heldout_pairs([capture], 3, seed=0, size=64)
+    again = heldout_pairs([cereal_capture], 3, seed=0, size=64)
     np.testing.assert_array_equal(again[2]["image1"], rendered[2]["image1"])
 
 

@@ -27,24 +27,12 @@ S = 64
 CFG = PairConfig(size=S, homography_prob=0.5, augment=None, length=1000)
 
 
-@pytest.fixture(scope="module")
-def capture(tmp_path_factory):
-    """One rendered object (two sequences of 16 frames, clean images) written by data/synth."""
-    from onepose_jax.data.synth import PRESETS, load_bundled, render_capture
-
-    spec = next(o.spec for o in load_bundled().objects if o.spec.name == "cereal")
-    cfg = dataclasses.replace(PRESETS["tiny"], frames=16, full_size=(200, 150), crop_size=96, degrade=0.0)
-    out = tmp_path_factory.mktemp("cap") / "0002-cereal"
-    render_capture(spec, out, seed=3, config=cfg)
-    return out
-
-
 def _bilinear(img, pts):
     return cv2.remap(img, pts[:, 0:1].astype(np.float32), pts[:, 1:2].astype(np.float32), cv2.INTER_LINEAR)[:, 0]
 
 
-def test_pairs_are_a_pure_function_of_seed_and_index(capture):
-    a, b = LoftrPairs([capture], CFG, seed=7), LoftrPairs([capture], CFG, seed=7)
+def test_pairs_are_a_pure_function_of_seed_and_index(cereal_capture):
+    a, b = LoftrPairs([cereal_capture], CFG, seed=7), LoftrPairs([cereal_capture], CFG, seed=7)
     kinds = set()
     for k in range(6):
         pa, pb = a.pair(k), b.pair(k)
@@ -53,11 +41,11 @@ def test_pairs_are_a_pure_function_of_seed_and_index(capture):
             np.testing.assert_array_equal(pa[key], pb[key])
         kinds.add(bool(pa["is_homography"]))
     assert kinds == {True, False}  # both kinds drawn
-    assert np.abs(a.pair(0)["image0"] - LoftrPairs([capture], CFG, seed=8).pair(0)["image0"]).max() > 0
+    assert np.abs(a.pair(0)["image0"] - LoftrPairs([cereal_capture], CFG, seed=8).pair(0)["image0"]).max() > 0
 
 
-def test_batches_follow_the_trainer_order_and_resume_exactly(capture):
-    src = LoftrPairs([capture], dataclasses.replace(CFG, augment=PairConfig().augment), seed=0)
+def test_batches_follow_the_trainer_order_and_resume_exactly(cereal_capture):
+    src = LoftrPairs([cereal_capture], dataclasses.replace(CFG, augment=PairConfig().augment), seed=0)
     it = src.batches(seed=5, batch_size=2, start_step=0)
     first = [next(it) for _ in range(3)]
     step, resumed = next(src.batches(seed=5, batch_size=2, start_step=2))
@@ -71,11 +59,11 @@ def test_batches_follow_the_trainer_order_and_resume_exactly(capture):
 
 
 @pytest.mark.parametrize("wide_prob", [0.0, 1.0])
-def test_rendered_views_have_exact_geometry(capture, wide_prob):
+def test_rendered_views_have_exact_geometry(cereal_capture, wide_prob):
     """Warping with the pair's depth, K and poses lands on the same content: of all shifts of the warp by
     multiples of half a pixel up to 1 px, the unshifted warp has the lowest photometric error."""
     cfg = dataclasses.replace(CFG, homography_prob=0.0, wide_prob=wide_prob)
-    src = LoftrPairs([capture], cfg, seed=1)
+    src = LoftrPairs([cereal_capture], cfg, seed=1)
     shifts = np.arange(-1.0, 1.01, 0.5)
     for k in range(3):
         p = src.pair(k)
@@ -92,10 +80,10 @@ def test_rendered_views_have_exact_geometry(capture, wide_prob):
         assert np.unravel_index(err.argmin(), err.shape) == (2, 2), (k, np.round(err, 3))
 
 
-def test_object_centric_view_is_the_color_crop_with_scaled_intrinsics(capture):
+def test_object_centric_view_is_the_color_crop_with_scaled_intrinsics(cereal_capture):
     from onepose_jax.data.onepose import read_sequence
 
-    seq = read_sequence(sorted(p for p in capture.iterdir() if p.is_dir())[0], extras=("depth",))
+    seq = read_sequence(sorted(p for p in cereal_capture.iterdir() if p.is_dir())[0], extras=("depth",))
     src = LoftrPairs([seq.path], dataclasses.replace(CFG, homography_prob=0.0), seed=0)
     view = src.views.view(0, 3, S, False, np.random.default_rng(0), src.config)
     crop = cv2.imread(str(seq.image_paths[3]), cv2.IMREAD_GRAYSCALE)
@@ -104,16 +92,16 @@ def test_object_centric_view_is_the_color_crop_with_scaled_intrinsics(capture):
     from onepose_jax.data.onepose import read_box
     from onepose_jax.data.synth import project
 
-    box = read_box(capture)
+    box = read_box(cereal_capture)
     np.testing.assert_allclose(project(view["K"], view["T_cam_obj"], box),
                                project(seq.K_crop[3], seq.T_cam_obj[3], box) * r + (r - 1) / 2, atol=1e-9)
     np.testing.assert_allclose(view["image"], cv2.resize(crop, (S, S), interpolation=cv2.INTER_AREA) / 255.0,
                                atol=1e-6)
 
 
-def test_reference_crop_band_has_no_depth(capture):
+def test_reference_crop_band_has_no_depth(cereal_capture):
     """The reference's crop is black above/below a wide box (SPEC 4): no GT there, depth elsewhere."""
-    src = LoftrPairs([capture], dataclasses.replace(CFG, homography_prob=0.0), seed=0)
+    src = LoftrPairs([cereal_capture], dataclasses.replace(CFG, homography_prob=0.0), seed=0)
     banded = 0
     for i in range(16):
         view = src.views.view(0, i, S, False, np.random.default_rng(0), src.config)
@@ -182,7 +170,7 @@ def test_supervision_on_homography_pairs_matches_the_homography():
     np.testing.assert_allclose(np.asarray(sup.w_kpts0)[m], (q[:, :2] / q[:, 2:])[m], atol=2e-3)
 
 
-def test_errors_name_the_problem(tmp_path, capture):
+def test_errors_name_the_problem(tmp_path, cereal_capture):
     seq = tmp_path / "seq"
     (seq / "color").mkdir(parents=True)
     with pytest.raises(CaptureError):
@@ -190,7 +178,7 @@ def test_errors_name_the_problem(tmp_path, capture):
     with pytest.raises(ValueError, match="multiple of 8"):
         PairConfig(size=60)
     with pytest.raises(ValueError, match="no frame pairs"):
-        LoftrPairs([capture], dataclasses.replace(CFG, min_deg=0.0, max_deg=1e-3))
+        LoftrPairs([cereal_capture], dataclasses.replace(CFG, min_deg=0.0, max_deg=1e-3))
     with pytest.raises(ValueError, match="index"):
         LoftrPairs((), CFG).pair(-1)
 
