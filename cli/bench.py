@@ -60,10 +60,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _write_json(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=1, default=float))
-    os.replace(tmp, path)
+    from onepose_jax.data.atomic import atomic_write_bytes
+
+    atomic_write_bytes(path, json.dumps(payload, indent=1, default=float).encode())
 
 
 def run(argv: list[str]) -> int:

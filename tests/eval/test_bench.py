@@ -116,3 +116,14 @@ def test_bfloat16_switch_makes_convs_and_dots_bf16():
     hlo = jax.jit(lambda s, x: nnx.merge(g, s)(x)).lower(s, jnp.zeros((1, 32, 32, 1))).as_text()
     convs = [line for line in hlo.splitlines() if "convolution" in line]
     assert convs and all("bf16" in line for line in convs)
+
+
+def test_cli_refuses_bad_arguments(tmp_path, capsys):
+    from onepose_jax.cli.bench import run
+
+    assert run(["nets", "--models", "matcher"]) == 1
+    assert "--reference-repo" in capsys.readouterr().err
+    assert run(["nets", "--reference-repo", str(tmp_path)]) == 1
+    assert "not a OnePose_Plus_Plus checkout" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        run(["nets", "--max-matches", "-3"])
