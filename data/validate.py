@@ -59,26 +59,11 @@ def check_intrinsics(K: np.ndarray, where: str | Path) -> np.ndarray:
 def check_pose(
     T: np.ndarray, where: str | Path, tol: float = RIGID_TOL, *, error: type[ValueError] = CaptureError
 ) -> np.ndarray:
-    """T [4, 4] float64 rigid (orthonormal R, det +1, last row 0 0 0 1), else ``error`` naming ``where``.
+    """T [4, 4] float64 rigid (orthonormal R, det +1, last row 0 0 0 1), else ``error`` naming ``where``
+    (`ops.geometry.assert_rigid`, the one rigidity check, raised as the capture reader's error)."""
+    from onepose_jax.ops.geometry import assert_rigid
 
-    The project's one rigidity check with messages (`ops.geometry.assert_rigid` calls it with ValueError);
-    each condition holds to within ``tol`` entry-wise.
-    """
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4):
-        raise error(f"{where}: expected a 4x4 rigid transform, got shape {T.shape}")
-    if not np.all(np.isfinite(T)):
-        raise error(f"{where}: pose has non-finite entries")
-    if np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > tol:
-        raise error(f"{where}: pose last row must be 0 0 0 1, got {T[3].tolist()}")
-    R = T[:3, :3]
-    ortho = np.abs(R @ R.T - np.eye(3)).max()
-    if ortho > tol:
-        raise error(f"{where}: rotation is not orthonormal (max |R R^T - I| = {ortho:.3g} > {tol:g})")
-    det = np.linalg.det(R)
-    if abs(det - 1.0) > tol:
-        raise error(f"{where}: rotation has determinant {det:.6g}, not +1 (a reflection?)")
-    return T
+    return assert_rigid(T, tol=tol, name=str(where), error=error)
 
 
 def check_box_corners(corners: np.ndarray, where: str | Path) -> np.ndarray:

@@ -12,7 +12,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
-from onepose_jax.data.validate import check_pose  # pure numpy: no import cycle
 
 # ----------------------------------------------------------------------------------------------- SE(3)
 
@@ -189,14 +188,28 @@ def is_rigid(
 
 
 def assert_rigid(
-    T: Float[np.ndarray, "4 4"], *, tol: float = 1e-4, name: str = "pose"
+    T: Float[np.ndarray, "4 4"], *, tol: float = 1e-4, name: str = "pose", error: type[ValueError] = ValueError
 ) -> Float[np.ndarray, "4 4"]:
-    """Return `T` as a float64 numpy `[4, 4]` array or raise ValueError saying what is wrong with it.
+    """Return `T` as a float64 numpy `[4, 4]` array or raise `error` naming `name` and what is wrong with it.
 
-    For data readers: `name` should say where the matrix came from (e.g. the file path). The checks and
-    messages are `data.validate.check_pose`'s (the one implementation), raised as plain ValueError.
+    The project's one rigidity check with messages (numpy; `data.validate.check_pose` calls it with the
+    capture reader's error type): orthonormal R, det +1, last row 0 0 0 1, each to within `tol` entry-wise.
     """
-    return check_pose(T, name, tol, error=ValueError)
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise error(f"{name}: expected a 4x4 rigid transform, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise error(f"{name}: pose has non-finite entries")
+    if np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > tol:
+        raise error(f"{name}: pose last row must be 0 0 0 1, got {T[3].tolist()}")
+    R = T[:3, :3]
+    ortho = np.abs(R @ R.T - np.eye(3)).max()
+    if ortho > tol:
+        raise error(f"{name}: rotation is not orthonormal (max |R R^T - I| = {ortho:.3g} > {tol:g})")
+    det = np.linalg.det(R)
+    if abs(det - 1.0) > tol:
+        raise error(f"{name}: rotation has determinant {det:.6g}, not +1 (a reflection?)")
+    return T
 
 
 # ------------------------------------------------------------------------------ rotation parametrisations
