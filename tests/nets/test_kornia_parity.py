@@ -42,17 +42,10 @@ def _pair(rng) -> tuple[np.ndarray, np.ndarray]:
 def _torch_model(cfg, seed: int):
     torch.manual_seed(seed)
     model = kornia_loftr.LoFTR(pretrained=None, config=cfg)
-    gen = torch.Generator().manual_seed(seed + 1)
-    with torch.no_grad():  # non-trivial norms, so identity BatchNorm / LayerNorm cannot hide a bug
-        for mod in model.modules():
-            if isinstance(mod, torch.nn.BatchNorm2d):
-                mod.weight.uniform_(0.5, 1.5, generator=gen)
-                mod.bias.uniform_(-0.2, 0.2, generator=gen)
-                mod.running_mean.uniform_(-0.2, 0.2, generator=gen)
-                mod.running_var.uniform_(0.5, 1.5, generator=gen)
-            elif isinstance(mod, torch.nn.LayerNorm):
-                mod.weight.uniform_(0.5, 1.5, generator=gen)
-                mod.bias.uniform_(-0.2, 0.2, generator=gen)
+    from onepose_jax.eval.bench_cases import randomize_norms
+
+    randomize_norms(model, seed + 1)  # non-trivial norms, so identity BatchNorm / LayerNorm cannot hide a bug
+    with torch.no_grad():
         # keep the fine stage well conditioned, as the fixtures do (parity README, "Generation choices")
         model.fine_preprocess.down_proj.weight.mul_(0.25)
         model.fine_preprocess.merge_feat.weight.mul_(0.25)
