@@ -23,6 +23,8 @@ from onepose_jax.train.loftr_data import LoftrPairs, PairConfig
 from onepose_jax.train.loftr_task import LoftrTaskConfig, make_loftr_loss, sample_gt_matches
 from onepose_jax.train.loop import Task, train
 
+from ._fixed import FixedBatch
+
 SIZE = 64  # 8x8 coarse cells: tiny, but the GT, focal and fine paths are the real ones
 
 
@@ -47,18 +49,6 @@ def test_sample_gt_matches_draws_distinct_gt_cells():
         sample_gt_matches(jax.random.key(0), jnp.asarray(matched), 21)
 
 
-class FixedPairs:
-    """Two fixed pairs (index = pair): every update of batch 2 sees both (overfitting check)."""
-
-    def __init__(self, batch):
-        self.batch = batch
-
-    def __len__(self):
-        return 2
-
-    def load(self, indices, seeds):
-        return {k: v[np.asarray(indices)] for k, v in self.batch.items()}
-
 
 def test_loss_falls_on_a_fixed_batch(tmp_path):
     cfg = LoftrTaskConfig(size=SIZE, num_fine=16)
@@ -67,7 +57,7 @@ def test_loss_falls_on_a_fixed_batch(tmp_path):
                        workdir=str(tmp_path / "run"), log_every=1, ckpt_every=1000, progress=False, tensorboard=False,
                        async_checkpointing=False)
     model = LoFTR(LOFTR_SFM_TINY, rngs=nnx.Rngs(0))
-    train(model, Task(make_loftr_loss(cfg), FixedPairs(batch)), tcfg)
+    train(model, Task(make_loftr_loss(cfg), FixedBatch(batch)), tcfg)
     lines = [json.loads(s) for s in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     hist = [ln for ln in lines if "loss" in ln]
     assert [ln["step"] for ln in hist] == list(range(1, 31))

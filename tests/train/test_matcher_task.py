@@ -21,6 +21,8 @@ from onepose_jax.train.matcher_task import (
 )
 from onepose_jax.train.supervision_3d import Supervision3DConfig, supervision_3d
 
+from ._fixed import FixedBatch
+
 S = 64
 
 
@@ -146,16 +148,6 @@ def test_samples_hold_a_padded_cloud_seen_by_the_query(capture):
     assert np.isfinite(b["desc3d_coarse"]).all() and b["desc3d_coarse"][0, :n].std(0).mean() > 0
 
 
-class Fixed:
-    def __init__(self, batch):
-        self.batch = batch
-
-    def __len__(self):
-        return 2
-
-    def load(self, indices, seeds):
-        return {k: v[np.asarray(indices)] for k, v in self.batch.items()}
-
 
 def test_matcher_loss_falls_on_a_fixed_batch(capture, tmp_path):
     loftr = calibrated_loftr(capture)
@@ -169,7 +161,7 @@ def test_matcher_loss_falls_on_a_fixed_batch(capture, tmp_path):
     tcfg = TrainConfig(optim=OptimConfig(lr=7e-4, schedule="constant", clip_norm=0.5), batch_size=2, max_steps=40,
                        workdir=str(tmp_path / "run"), log_every=1, ckpt_every=1000, progress=False,
                        tensorboard=False, async_checkpointing=False)
-    train(model, Task(make_matcher_loss(TASK), Fixed(batch)), tcfg)
+    train(model, Task(make_matcher_loss(TASK), FixedBatch(batch)), tcfg)
     hist = [json.loads(s) for s in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     hist = [h for h in hist if "loss" in h]
     first, last = hist[0], hist[-1]
