@@ -363,8 +363,50 @@ def evaluate_matchers(matchers: Mapping[str, Matcher], pair_sets: Mapping[str, S
             results[name][set_name] = summarize(recs, config)
     report = {"protocol": asdict(config), "results": results, "per_pair": per_pair}
     if out_json is not None:
-        from onepose_jax.data.atomic import atomic_write_bytes
-
-        text = json.dumps(_jsonable(report), indent=1, sort_keys=True, allow_nan=False)
-        atomic_write_bytes(out_json, (text + "\n").encode())
+        write_report(report, out_json)
     return report
+
+
+def write_report(report: Mapping, path: str | Path) -> None:
+    """`report` as strict JSON (inf / NaN -> null, sorted keys), written atomically to `path`."""
+    from onepose_jax.data.atomic import atomic_write_bytes
+
+    text = json.dumps(_jsonable(report), indent=1, sort_keys=True, allow_nan=False)
+    atomic_write_bytes(path, (text + "\n").encode())
+
+
+# ------------------------------------------------------------------------------------------ breakdowns
+
+
+def object_of(record: Mapping) -> str:
+    """Object folder of a rendered pair's record (its name is "<object dir>/<sequence>:<frames>:<views>")."""
+    return str(record["name"]).split("/", 1)[0]
+
+
+def texture_classes(capture_dirs: Sequence[str | Path]) -> dict[str, str]:
+    """{object folder name: "textured" | "low-texture"} from each object's render.json (`data/synth.py`)."""
+    classes = {}
+    for d in capture_dirs:
+        meta_path = Path(d) / "render.json"
+        if not meta_path.is_file():
+            raise FileNotFoundError(f"{meta_path}: not a rendered object folder (no render.json)")
+        classes[Path(d).name] = "textured" if json.loads(meta_path.read_text())["textured"] else "low-texture"
+    return classes
+
+
+def breakdown(records: Sequence[dict], classes: Mapping[str, str],
+              config: MatchQualityConfig = DEFAULT) -> dict[str, dict]:
+    """Figures of rendered-pair records per object and per texture class: {"objects": {object: figures},
+    "classes": {"textured" | "low-texture": figures}} (`summarize` of each group; classes from
+    `texture_classes`). A record of an object missing from `classes` is an error, not a silent drop."""
+    by_object: dict[str, list] = {}
+    for r in records:
+        by_object.setdefault(object_of(r), []).append(r)
+    unknown = sorted(set(by_object) - set(classes))
+    if unknown:
+        raise KeyError(f"records of objects without a texture class: {unknown}")
+    by_class: dict[str, list] = {}
+    for obj, recs in by_object.items():
+        by_class.setdefault(classes[obj], []).extend(recs)
+    return {"objects": {k: summarize(v, config) for k, v in sorted(by_object.items())},
+            "classes": {k: summarize(v, config) for k, v in sorted(by_class.items())}}
