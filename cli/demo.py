@@ -50,7 +50,7 @@ def run(argv: list[str]) -> int:
     import numpy as np
     from onepose_jax.data.synth import PRESETS, render_capture
     from onepose_jax.eval import match_quality as mq
-    from onepose_jax.eval.pictures import draw_matches_2d2d, write_png
+    from onepose_jax.eval.pictures import write_png
     from onepose_jax.nets.checkpoint import load_model
     from onepose_jax.nets.pretrained import load_loftr
 
@@ -72,10 +72,7 @@ def run(argv: list[str]) -> int:
         figures[name] = mq.summarize(records)
         first[name] = match(np.asarray(pairs[0]["image0"]), np.asarray(pairs[0]["image1"]))
     for name, (k0, k1, _) in first.items():
-        err = mq.match_errors(pairs[0], k0, k1)
-        img0 = (np.asarray(pairs[0]["image0"]) * 255).astype(np.uint8)
-        img1 = (np.asarray(pairs[0]["image1"]) * 255).astype(np.uint8)
-        write_png(out / f"matches_{name}.png", draw_matches_2d2d(img0, img1, k0, k1, correct=err < 3.0))
+        write_png(out / f"matches_{name}.png", mq.draw_pair_matches(pairs[0], k0, k1))
 
     summary = {"object": obj.dir_name, "split": obj.split, "pairs": args.pairs, "size": args.size,
                "loftr_config": type(config).__name__, "render_seconds": t_render, "figures": figures}

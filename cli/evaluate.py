@@ -31,6 +31,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-sift", action="store_true", help="leave out the SIFT baseline")
     p.add_argument("--thr", type=float, nargs="+", default=None,
                    help="LoFTR coarse match threshold(s); one LoFTR row per value (default: the checkpoint's)")
+    p.add_argument("--pictures", action="store_true",
+                   help="also draw each matcher's matches on the first rendered pair of every object "
+                        "(<out>/pictures/<matcher>_<object>.png; green = under 3 px, red = wrong)")
     p.add_argument("--seed", type=int, default=1, help="pair-set seed (default: 1; training validates on 0)")
     p.add_argument("--out", type=Path, default=Path("out/evaluate"), help="output folder (default: out/evaluate)")
     return p
@@ -71,6 +74,7 @@ def run(argv: list[str]) -> int:
         missing = [str(d) for d in args.captures if not (d / "render.json").is_file()]
         if missing:
             raise SystemExit(f"onepose evaluate: not rendered object folders (no render.json): {missing}")
+    import numpy as np
     from onepose_jax.eval import match_quality as mq
     from onepose_jax.nets.checkpoint import load_model
     from onepose_jax.nets.pretrained import load_loftr
@@ -95,6 +99,16 @@ def run(argv: list[str]) -> int:
                            for m, per_set in report["per_pair"].items() if "rendered" in per_set}
     report["settings"] = {"captures": [str(c) for c in captures], "weights": str(args.weights or "shipped"),
                           "size": args.size, "seed": args.seed, "seconds": time.perf_counter() - t0}
+    if args.pictures and "rendered" in sets:
+        from onepose_jax.eval.pictures import write_png
+
+        first = {}
+        for pair in sets["rendered"]:
+            first.setdefault(mq.object_of(pair), pair)
+        for m, match in matchers.items():
+            for obj, pair in sorted(first.items()):
+                k0, k1, _ = match(np.asarray(pair["image0"]), np.asarray(pair["image1"]))
+                write_png(args.out / "pictures" / f"{m}_{obj}.png", mq.draw_pair_matches(pair, k0, k1))
     mq.write_report(report, args.out / "report.json")
 
     width = max(len(m) for m in matchers) + 2

@@ -375,6 +375,17 @@ def write_report(report: Mapping, path: str | Path) -> None:
     atomic_write_bytes(path, (text + "\n").encode())
 
 
+def draw_pair_matches(pair: Mapping, kpts0: np.ndarray, kpts1: np.ndarray,
+                      config: MatchQualityConfig = DEFAULT) -> np.ndarray:
+    """RGB picture of a pair's matches (image1 to the right): green where the reprojection error is below
+    `config.precision_px`, red otherwise (unverifiable matches are red), as `match_errors` decides."""
+    from onepose_jax.eval.pictures import draw_matches_2d2d
+
+    err = match_errors(pair, kpts0, kpts1, config)
+    img0, img1 = (_to_uint8(np.asarray(pair[k])) for k in ("image0", "image1"))
+    return draw_matches_2d2d(img0, img1, kpts0, kpts1, correct=err < config.precision_px)
+
+
 # ------------------------------------------------------------------------------------------ breakdowns
 
 

@@ -42,7 +42,7 @@ def test_texture_classes_read_render_json(cereal_capture, tmp_path):
 def test_evaluate_cli_report(cereal_capture, tmp_path, capsys):
     out = tmp_path / "ev"
     argv = ["evaluate", "--captures", str(cereal_capture), "--rendered", "3", "--homography", "2", "--no-stereo",
-            "--size", "64", "--thr", "0.2", "0.6", "--out", str(out)]
+            "--size", "64", "--thr", "0.2", "0.6", "--pictures", "--out", str(out)]
     assert main(argv) == 0
     report = json.loads((out / "report.json").read_text())
     assert set(report["results"]) == {"loftr@0.2", "loftr@0.6", "sift"}
@@ -54,6 +54,8 @@ def test_evaluate_cli_report(cereal_capture, tmp_path, capsys):
     # a higher coarse threshold keeps a subset of the matches
     hi, lo = report["results"]["loftr@0.6"], report["results"]["loftr@0.2"]
     assert hi["rendered"]["matches_per_pair"] <= lo["rendered"]["matches_per_pair"]
+    for m in report["results"]:
+        assert (out / "pictures" / f"{m}_{cereal_capture.name}.png").stat().st_size > 1000
     printed = capsys.readouterr().out
     assert "rendered/textured" in printed and "sift" in printed
 
