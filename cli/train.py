@@ -148,9 +148,13 @@ def _build_matcher(args):
 
 
 def _run_training(model, task, cfg, extra) -> int:
-    from onepose_jax.train.loop import train
+    from onepose_jax.train.loop import TrainingInterrupted, train
 
-    result = train(model, task, cfg, extra_config=extra)
+    try:
+        result = train(model, task, cfg, extra_config=extra)
+    except TrainingInterrupted as stop:
+        print(f"onepose train: {stop}; run the same command to resume", file=sys.stderr)
+        return 130
     print(f"trained {result.step - result.start_step} steps (from step {result.start_step}) in {cfg.workdir}; "
           f"last metrics {json.dumps(result.last_metrics, sort_keys=True)}")
     return 0

@@ -75,6 +75,17 @@ class TrainResult:
     last_metrics: dict[str, float]
 
 
+class TrainingInterrupted(KeyboardInterrupt):
+    """Raised by `train` on Ctrl-C (KeyboardInterrupt) after pending checkpoint writes have finished: `step`
+    is the last update completed, `checkpoint` the newest complete checkpoint (None if none yet), from which
+    the same call resumes."""
+
+    def __init__(self, step: int, checkpoint: int | None, workdir: Path) -> None:
+        where = f"checkpoint {checkpoint}" if checkpoint is not None else "the start (no checkpoint yet)"
+        super().__init__(f"interrupted after step {step}; {workdir} resumes from {where}")
+        self.step, self.checkpoint, self.workdir = step, checkpoint, workdir
+
+
 def epoch_permutation(seed: int, epoch: int, n: int) -> np.ndarray:
     """Order of the N examples in `epoch`: a pure function of (seed, epoch)."""
     return np.random.default_rng([seed, epoch]).permutation(n)
@@ -233,6 +244,7 @@ def train(
     prefetch = Prefetcher(lambda s: _host_batch(task.data, cfg, s, rows), range(start, total), cfg.prefetch)
     last: dict[str, float] = {}
     t_last, steps_since = time.perf_counter(), 0
+    done, interrupted = start, False
     try:
         for s, host in prefetch:
             batch = parallel.put_batch(host, bsh, global_batch=cfg.batch_size, batch_axis=1)
@@ -267,10 +279,17 @@ def train(
                 state = {"params": params, "rest": rest, "opt_state": opt_state, "key": key_data}
                 ckpt.save(done, state, meta, val)
             logger.advance()
+    except KeyboardInterrupt:
+        interrupted = True
     finally:
         prefetch.close()
+        if interrupted:
+            ckpt.wait()  # a checkpoint being written when Ctrl-C came completes first
+            newest = ckpt.latest_step()
         ckpt.close()
         logger.close()
+    if interrupted:
+        raise TrainingInterrupted(done, newest, workdir)
     return TrainResult(
         model=merge_model(graphdef, params, rest, train=False),
         params=params,

@@ -1,4 +1,4 @@
-"""Exact resume after SIGKILL, checkpoint retention (last N + best) and layout errors.
+"""Exact resume after SIGKILL or Ctrl-C, checkpoint retention (last N + best) and layout errors.
 
 Run as a script (`python test_resume.py WORKDIR SLEEP`) this file is the tiny training run the
 tests start in a subprocess.
@@ -20,7 +20,7 @@ import pytest
 from flax import nnx
 from onepose_jax.train.checkpoint import Checkpointer
 from onepose_jax.train.config import OptimConfig, TrainConfig
-from onepose_jax.train.loop import Task, train
+from onepose_jax.train.loop import Task, TrainingInterrupted, train
 
 TOTAL = 24  # 48 examples / (4 x accum 2) = 6 steps per epoch, 4 epochs
 
@@ -83,7 +83,11 @@ def main(workdir: str, delay: float) -> None:
     def validate(model, step):
         return {"val_mse": float(jnp.mean((model(data.x) - data.y) ** 2))}
 
-    res = train(Net(nnx.Rngs(0)), Task(loss_fn, data, validate), run_config(workdir), extra_config={"net": "tiny"})
+    try:
+        res = train(Net(nnx.Rngs(0)), Task(loss_fn, data, validate), run_config(workdir), extra_config={"net": "tiny"})
+    except TrainingInterrupted as stop:
+        print(stop, file=sys.stderr)
+        sys.exit(130)
     flat = {jax.tree_util.keystr(k): np.asarray(v) for k, v in jax.tree_util.tree_leaves_with_path((res.params, res.rest))}
     np.savez(Path(workdir) / "final.npz", **flat)
 
@@ -104,38 +108,78 @@ def _train_lines(path):
     return out
 
 
-@pytest.mark.slow
-def test_sigkill_then_resume_is_bit_exact(tmp_path):
-    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    ref, killed = tmp_path / "ref", tmp_path / "killed"
-    subprocess.run(_cmd(ref, 0.0), check=True, env=env, timeout=300)
+ENV = {**os.environ, "JAX_PLATFORMS": "cpu"}
 
-    proc = subprocess.Popen(_cmd(killed, 0.1), env=env)
-    ckdir = killed / "checkpoints"
+
+@pytest.fixture(scope="module")
+def reference_run(tmp_path_factory):
+    ref = tmp_path_factory.mktemp("ref")
+    subprocess.run(_cmd(ref, 0.0), check=True, env=ENV, timeout=300)
+    return ref
+
+
+def _stop_after_first_checkpoint(workdir, sig):
+    """Start the run, send `sig` once its first checkpoint exists; returns (process, steps saved, stderr)."""
+    proc = subprocess.Popen(_cmd(workdir, 0.1), env=ENV, stderr=subprocess.PIPE, text=True)
+    ckdir = workdir / "checkpoints"
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None:
         if ckdir.is_dir() and any(p.name.isdigit() for p in ckdir.iterdir()):
             break
         time.sleep(0.01)
-    assert proc.poll() is None, "training finished before it could be killed"
-    proc.send_signal(signal.SIGKILL)
-    proc.wait(timeout=30)
-    assert proc.returncode == -signal.SIGKILL
+    assert proc.poll() is None, "training finished before it could be stopped"
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
     saved = sorted(int(p.name) for p in ckdir.iterdir() if p.name.isdigit())
-    assert saved and max(saved) < TOTAL and not (killed / "final.npz").exists()
+    assert saved and max(saved) < TOTAL and not (workdir / "final.npz").exists()
+    return proc, saved, err
 
-    subprocess.run(_cmd(killed, 0.1), check=True, env=env, timeout=300)
-    a, b = np.load(ref / "final.npz"), np.load(killed / "final.npz")
+
+def _assert_same_final(ref, resumed):
+    a, b = np.load(ref / "final.npz"), np.load(resumed / "final.npz")
     assert sorted(a.files) == sorted(b.files) and len(a.files) == 8  # 6 params + BN mean/var
     for name in a.files:
         # same program on the same CPU, restored exact float32 values: bitwise equal
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_is_bit_exact(tmp_path, reference_run):
+    ref, killed = reference_run, tmp_path / "killed"
+    proc, _, _ = _stop_after_first_checkpoint(killed, signal.SIGKILL)
+    assert proc.returncode == -signal.SIGKILL
+
+    subprocess.run(_cmd(killed, 0.1), check=True, env=ENV, timeout=300)
+    _assert_same_final(ref, killed)
     # identical loss history: the resumed run saw the same batches, keys and lrs
     assert _train_lines(ref / "metrics.jsonl") == _train_lines(killed / "metrics.jsonl")
     ref_steps = [r["step"] for r in _train_lines(ref / "metrics.jsonl") if "loss" in r]
     assert ref_steps == list(range(1, TOTAL + 1))
     cfg = json.loads((killed / "config.json").read_text())
     assert cfg["train"]["seed"] == 3 and cfg["extra"] == {"net": "tiny"}
+
+
+@pytest.mark.slow
+def test_ctrl_c_names_the_checkpoint_to_resume_from(tmp_path, reference_run):
+    stopped = tmp_path / "stopped"
+    proc, saved, err = _stop_after_first_checkpoint(stopped, signal.SIGINT)
+    assert proc.returncode == 130, err
+    assert f"resumes from checkpoint {max(saved)}" in err, err
+    subprocess.run(_cmd(stopped, 0.0), check=True, env=ENV, timeout=300)
+    _assert_same_final(reference_run, stopped)
+
+
+def test_train_cli_reports_an_interrupt_and_exits_130(monkeypatch, capsys, tmp_path):
+    import onepose_jax.train.loop as loop
+    from onepose_jax.cli import train as train_cli
+
+    def interrupted(*args, **kwargs):
+        raise TrainingInterrupted(7, 6, tmp_path)
+
+    monkeypatch.setattr(loop, "train", interrupted)
+    assert train_cli._run_training(None, None, run_config(str(tmp_path)), {}) == 130
+    err = capsys.readouterr().err
+    assert "interrupted after step 7" in err and "resumes from checkpoint 6" in err and "same command" in err
 
 
 def test_keeps_last_n_and_best(tmp_path):
