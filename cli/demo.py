@@ -48,7 +48,6 @@ def run(argv: list[str]) -> int:
     if args.size % 8:
         raise SystemExit(f"onepose demo: --size must be a multiple of 8, got {args.size}")
     import numpy as np
-    from onepose_jax.data.synth import PRESETS, render_capture
     from onepose_jax.eval import match_quality as mq
     from onepose_jax.eval.pictures import write_png
     from onepose_jax.nets.checkpoint import load_model
@@ -59,7 +58,7 @@ def run(argv: list[str]) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     obj_dir = out / "capture" / obj.dir_name
-    render_capture(obj.spec, obj_dir, seed=bundled.seed + obj.id, config=PRESETS[bundled.preset])
+    bundled.render(obj, obj_dir)
     t_render = time.perf_counter() - t0
     print(f"rendered {obj.dir_name} ({obj.split} object) into {obj_dir} in {t_render:.1f} s")
 

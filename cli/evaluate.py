@@ -40,7 +40,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _bundled_val_captures(out: Path) -> list[Path]:
-    from onepose_jax.data.synth import PRESETS, load_bundled, render_capture
+    from onepose_jax.data.synth import load_bundled
 
     bundled = load_bundled("default")
     dirs = []
@@ -48,7 +48,7 @@ def _bundled_val_captures(out: Path) -> list[Path]:
         d = out / obj.dir_name
         if not (d / "render.json").is_file():
             t0 = time.perf_counter()
-            render_capture(obj.spec, d, seed=bundled.seed + obj.id, config=PRESETS[bundled.preset])
+            bundled.render(obj, d)
             print(f"rendered {obj.dir_name} in {time.perf_counter() - t0:.1f} s", flush=True)
         dirs.append(d)
     return dirs

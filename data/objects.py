@@ -2,7 +2,8 @@
 
 Every object lives in its own frame: metres, z up, the annotated 3D box axis-aligned and centred on the
 origin (the OnePose convention, SPEC 5: corners at ±extent/2), its largest extent equal to ``size_m``.
-Photo textures are real photographs shipped with scikit-image (licences in ``PHOTO_LICENSES``); meshes and
+Photo textures are real photographs shipped with scikit-image (licences in ``PHOTO_LICENSES`` for the training
+pool and ``HELDOUT_PHOTO_LICENSES`` for the photographs kept for evaluation); meshes and
 their textures are vendored in ``data/assets`` (licences in ``data/assets/LICENSES.md``).
 """
 
@@ -33,6 +34,18 @@ PHOTO_LICENSES = {
     "retina": "CC0 (Mikael Haggstrom, Wikimedia)",
     "clock": "public domain (photographer Stefan van der Walt)",
 }
+
+# skimage.data photographs kept for evaluation only: textures and backgrounds of the bundled validation
+# objects (`data/scenes.HELDOUT_BACKDROPS`) and the evaluation homographies (`train.homography.EVAL_PHOTOS`).
+# No training input uses them (tests/train/test_loftr_data.py checks it).
+HELDOUT_PHOTO_LICENSES = {
+    "cell": "CC0 (Paul Mueller, quantitative phase image)",
+    "microaneurysms": "CC0 (Andreas Maier, HRF fundus image database)",
+    "coins": "no known copyright restrictions (Brooklyn Museum collection)",
+    "immunohistochemistry": "no known copyright restrictions (CMMI microscopy photograph)",
+    "text": "no known copyright restrictions, public domain (Wikipedia File:Corner.png)",
+}
+ALL_PHOTOS = {**PHOTO_LICENSES, **HELDOUT_PHOTO_LICENSES}
 
 # Vendored meshes: file, own texture (or None), rotation of the file's axes into z-up (degrees about x),
 # shading ('smooth' normals averaged over coincident vertices, 'flat' per face).
@@ -75,8 +88,8 @@ class ObjectSpec:
                              f"mesh:<{'|'.join(MESH_ASSETS)}>")
         kind, _, arg = self.texture.partition(":")
         if kind in ("photo", "lowtex"):
-            if arg not in PHOTO_LICENSES:
-                raise ValueError(f"object {self.name!r}: unknown photo {arg!r}; use one of {sorted(PHOTO_LICENSES)}")
+            if arg not in ALL_PHOTOS:
+                raise ValueError(f"object {self.name!r}: unknown photo {arg!r}; use one of {sorted(ALL_PHOTOS)}")
         elif self.texture == "asset":
             if not self.shape.startswith("mesh:") or MESH_ASSETS[self.shape[5:]][1] is None:
                 raise ValueError(f"object {self.name!r}: texture 'asset' needs a mesh with its own texture")
@@ -115,8 +128,8 @@ def box_corners(extent: np.ndarray) -> np.ndarray:
 @cache
 def load_photo(name: str) -> np.ndarray:
     """A real photograph from scikit-image as uint8 [h,w,3] RGB (greyscale ones replicated); cached."""
-    if name not in PHOTO_LICENSES:
-        raise ValueError(f"unknown photo {name!r}; use one of {sorted(PHOTO_LICENSES)}")
+    if name not in ALL_PHOTOS:
+        raise ValueError(f"unknown photo {name!r}; use one of {sorted(ALL_PHOTOS)}")
     import skimage.data
 
     image = np.asarray(getattr(skimage.data, name)())

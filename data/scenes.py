@@ -12,13 +12,23 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .objects import PHOTO_LICENSES, load_photo
+from .objects import ALL_PHOTOS, HELDOUT_PHOTO_LICENSES, PHOTO_LICENSES, load_photo
 from .render import Drawable, Lighting, Material, Mesh
 
 LABEL_OBJECT, LABEL_BACKGROUND, LABEL_OCCLUDER = 1, 2, 3
 BACKGROUNDS = ("plane", "room", "clutter")
 LIGHTINGS = ("studio", "warm", "dim", "bright", "coloured")
-BACKDROP_PHOTOS = tuple(sorted(PHOTO_LICENSES))
+BACKDROP_PHOTOS = tuple(sorted(PHOTO_LICENSES))  # backgrounds of training objects (and the default)
+HELDOUT_BACKDROPS = tuple(sorted(HELDOUT_PHOTO_LICENSES))  # backgrounds of validation objects, never trained on
+
+
+def check_backdrops(photos) -> tuple[str, ...]:
+    """A non-empty pool of known photograph names, as a tuple."""
+    photos = tuple(str(p) for p in photos)
+    unknown = sorted(set(photos) - set(ALL_PHOTOS))
+    if not photos or unknown:
+        raise ValueError(f"backdrop photos must be a non-empty subset of {sorted(ALL_PHOTOS)}; got {photos}")
+    return photos
 
 
 def _quad(size_x: float, size_y: float) -> Mesh:
@@ -77,16 +87,19 @@ def _photo_material(name: str, scale: float, rng: np.random.Generator) -> Materi
     return Material("triplanar", tint, load_photo(name), tex_scale=scale, specular=0.02)
 
 
-def background(kind: str, rng: np.random.Generator, *, floor_z: float, keep_out: float) -> list[Drawable]:
+def background(kind: str, rng: np.random.Generator, *, floor_z: float, keep_out: float,
+               photos: tuple[str, ...] = BACKDROP_PHOTOS) -> list[Drawable]:
     """Static background drawables (label LABEL_BACKGROUND).
 
     kind: 'plane' (textured support plane), 'room' (plane plus four photo walls), 'clutter' (plane plus random
     photo-textured boxes and cylinders). floor_z: plane height (m); keep_out: radius (m) around the z axis
     kept free of clutter and walls, larger than the camera's farthest distance so nothing blocks the object.
+    photos: the pool the floor, wall and clutter photographs are drawn from.
     """
     if kind not in BACKGROUNDS:
         raise ValueError(f"background must be one of {BACKGROUNDS}, got {kind!r}")
-    photos = rng.choice(BACKDROP_PHOTOS, size=6)
+    pool = check_backdrops(photos)
+    photos = [str(p) for p in rng.choice(pool, size=6)]  # plain str: one cached copy of each photograph
     floor = _photo_material(photos[0], float(rng.uniform(0.15, 0.5)), rng)
     size = 4.0 * keep_out + 2.0
     items = [Drawable(_quad(size, size), floor, _pose((0, 0, floor_z), float(rng.uniform(0, np.pi))),
@@ -108,7 +121,7 @@ def background(kind: str, rng: np.random.Generator, *, floor_z: float, keep_out:
         for _ in range(int(rng.integers(8, 16))):
             r = keep_out + float(rng.uniform(0.1, 0.8))
             a = float(rng.uniform(0, 2 * np.pi))
-            mat = _photo_material(str(rng.choice(BACKDROP_PHOTOS)), float(rng.uniform(0.1, 0.4)), rng)
+            mat = _photo_material(str(rng.choice(pool)), float(rng.uniform(0.1, 0.4)), rng)
             if rng.random() < 0.6:
                 ext = rng.uniform(0.05, 0.35, 3)
                 mesh = _box(ext)
@@ -121,14 +134,15 @@ def background(kind: str, rng: np.random.Generator, *, floor_z: float, keep_out:
     return items
 
 
-def occluder(rng: np.random.Generator, *, extent: np.ndarray, floor_z: float) -> Drawable:
+def occluder(rng: np.random.Generator, *, extent: np.ndarray, floor_z: float,
+             photos: tuple[str, ...] = BACKDROP_PHOTOS) -> Drawable:
     """A post standing on the plane just beside the object (label LABEL_OCCLUDER): it hides part of the
-    object from some azimuths of a full turn."""
+    object from some azimuths of a full turn; its texture is drawn from `photos`."""
     radius_obj = 0.5 * float(np.hypot(extent[0], extent[1]))
     r = radius_obj + float(rng.uniform(0.02, 0.06))
     a = float(rng.uniform(0, 2 * np.pi))
     h = float(rng.uniform(0.8, 1.5)) * float(extent[2])
-    mat = _photo_material(str(rng.choice(BACKDROP_PHOTOS)), 0.1, rng)
+    mat = _photo_material(str(rng.choice(check_backdrops(photos))), 0.1, rng)
     if rng.random() < 0.5:
         mesh = _cylinder(float(rng.uniform(0.008, 0.02)), h)
     else:

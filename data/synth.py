@@ -28,12 +28,15 @@ from .objects import ObjectModel, ObjectSpec, build_object
 from .pinhole import project_points
 from .render import Drawable, Renderer
 from .scenes import (
+    BACKDROP_PHOTOS,
     BACKGROUNDS,
+    HELDOUT_BACKDROPS,
     LABEL_OBJECT,
     LIGHTINGS,
     PathConfig,
     apply_degradation,
     background,
+    check_backdrops,
     draw_degradation,
     handheld_path,
     lighting,
@@ -53,7 +56,9 @@ class CaptureConfig:
     SPEC 4) or 'render' (scene content everywhere); degrade: strength of noise/blur/exposure (0 = none);
     occluder_test / occluder_reference: place a post beside the object in that sequence; path: camera path;
     test_frames: frames of the test sequence (None = ``frames``); crop_depth: also write depth and mask at
-    the crops (``depth_crop/``, ``mask_crop/``, zero where a 'reference' crop is black).
+    the crops (``depth_crop/``, ``mask_crop/``, zero where a 'reference' crop is black); backdrops: the
+    photographs backgrounds and occluders are textured with (``for_split`` gives validation objects the
+    held-out pool).
     """
 
     frames: int = 16
@@ -68,8 +73,10 @@ class CaptureConfig:
     path: PathConfig = field(default_factory=PathConfig)
     test_frames: int | None = None
     crop_depth: bool = False
+    backdrops: tuple[str, ...] = BACKDROP_PHOTOS
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "backdrops", check_backdrops(self.backdrops))
         if self.frames < 1:
             raise ValueError(f"frames must be >= 1, got {self.frames}")
         if self.test_frames is not None and self.test_frames < 1:
@@ -178,9 +185,9 @@ def render_sequence(renderer: Renderer, model: ObjectModel, plan: SequencePlan, 
     n = config.frames if frames is None else frames
     poses = handheld_path(rng, n, radius=radius, fov_y=fov_y, config=config.path)
     far_cam = float(np.linalg.norm(poses[:, :3, 3], axis=1).max())
-    scene = background(plan.background, rng, floor_z=floor_z, keep_out=far_cam + 0.05)
+    scene = background(plan.background, rng, floor_z=floor_z, keep_out=far_cam + 0.05, photos=config.backdrops)
     if plan.occluder:
-        scene.append(occluder(rng, extent=ext, floor_z=floor_z))
+        scene.append(occluder(rng, extent=ext, floor_z=floor_z, photos=config.backdrops))
     light = lighting(plan.lighting, rng)
     obj = [Drawable(m, mat, T, LABEL_OBJECT) for m, mat, T in model.parts]
     drawables = obj + scene
@@ -300,6 +307,14 @@ def _render_timed(spec: ObjectSpec, obj_dir: Path, seed: int, config: CaptureCon
     return summary
 
 
+def for_split(config: CaptureConfig, split: str) -> CaptureConfig:
+    """The config an object of `split` is rendered with: validation objects get the held-out backdrop pool
+    (`HELDOUT_BACKDROPS`, photographs no training input uses) unless `config` names its own pool."""
+    if split == "val" and config.backdrops == BACKDROP_PHOTOS:
+        return replace(config, backdrops=HELDOUT_BACKDROPS)
+    return config
+
+
 def render_set(objects: Sequence[BundledObject], out: str | Path, *, seed: int,
                config: CaptureConfig = PRESETS["default"], jobs: int | None = None) -> Iterator[tuple[BundledObject, dict]]:
     """Render objects into ``out/<dir_name>`` with ``jobs`` processes (None = ``auto_jobs``).
@@ -317,7 +332,7 @@ def render_set(objects: Sequence[BundledObject], out: str | Path, *, seed: int,
     if jobs <= 1:
         with Renderer() as renderer:
             for obj in objects:
-                yield obj, _render_timed(obj.spec, out / obj.dir_name, seed, config, renderer)
+                yield obj, _render_timed(obj.spec, out / obj.dir_name, seed, for_split(config, obj.split), renderer)
         return
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
@@ -325,7 +340,8 @@ def render_set(objects: Sequence[BundledObject], out: str | Path, *, seed: int,
     threads = max(1, cpu_count() // jobs)
     with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
                              initargs=(threads,)) as pool:
-        futures = [pool.submit(_render_timed, obj.spec, out / obj.dir_name, seed, config) for obj in objects]
+        futures = [pool.submit(_render_timed, obj.spec, out / obj.dir_name, seed, for_split(config, obj.split))
+                   for obj in objects]
         try:
             for obj, fut in zip(objects, futures, strict=True):
                 yield obj, fut.result()
@@ -362,6 +378,12 @@ class BundledSet:
     def split(self, which: str) -> list[BundledObject]:
         """The objects of one split ('train' or 'val')."""
         return [o for o in self.objects if o.split == which]
+
+    def render(self, obj: BundledObject, obj_dir: str | Path, renderer: Renderer | None = None) -> dict:
+        """Render one of the set's objects into `obj_dir` exactly as `onepose render` does (the set's seed
+        and preset, `for_split`); returns `render_capture`'s summary."""
+        config = for_split(PRESETS[self.preset], obj.split)
+        return render_capture(obj.spec, obj_dir, seed=self.seed, config=config, renderer=renderer)
 
 
 def load_bundled(name: str = "default") -> BundledSet:

@@ -12,6 +12,7 @@ from onepose_jax.data import onepose as op
 from onepose_jax.data.objects import ObjectSpec, build_object
 from onepose_jax.data.raycast import raycast_depth
 from onepose_jax.data.render import Renderer
+from onepose_jax.data.scenes import BACKDROP_PHOTOS, HELDOUT_BACKDROPS
 from onepose_jax.data.synth import DEPTH_SCALE, PRESETS, load_bundled, render_capture
 
 TINY = replace(PRESETS["tiny"], frames=3, occluder_test=False)
@@ -146,12 +147,33 @@ def test_cli_renders_and_reader_accepts(tmp_path, capsys):
     for name in summary["split"]["train"] + summary["split"]["val"]:
         obj = op.read_object(out / name)
         assert all(len(op.read_sequence(p, extras=("depth", "mask"))) == 2 for p in obj.sequence_dirs)
+    # validation objects are rendered in front of the held-out photographs, training objects are not
+    backdrops = {n: json.loads((out / n / "render.json").read_text())["config"]["backdrops"]
+                 for n in ("0002-cereal-textured", "0013-stone-lowtexture")}
+    assert backdrops == {"0002-cereal-textured": list(BACKDROP_PHOTOS),
+                         "0013-stone-lowtexture": list(HELDOUT_BACKDROPS)}
     assert render_cli(["--out", str(out), "--objects", "teapot"]) == 2
     assert "no object 'teapot'" in capsys.readouterr().out
     assert render_cli(["--out", str(out), "--jobs", "0"]) == 2
     assert "--jobs must be >= 1" in capsys.readouterr().out
     assert render_cli(["--out", str(out), "--test-frames", "0"]) == 2
     assert "test_frames must be >= 1" in capsys.readouterr().out
+
+
+def test_backgrounds_and_occluders_draw_their_photographs_from_the_given_pool():
+    from onepose_jax.data.objects import load_photo
+    from onepose_jax.data.scenes import background, occluder
+
+    pool = ("cell", "text")
+    allowed = {id(load_photo(p)) for p in pool}
+    for kind in ("plane", "room", "clutter"):
+        items = background(kind, np.random.default_rng(1), floor_z=0.0, keep_out=1.0, photos=pool)
+        items.append(occluder(np.random.default_rng(2), extent=np.full(3, 0.1), floor_z=0.0, photos=pool))
+        assert {id(d.material.texture) for d in items} <= allowed
+    with pytest.raises(ValueError, match="backdrop photos"):
+        background("plane", np.random.default_rng(0), floor_z=0.0, keep_out=1.0, photos=("teapot",))
+    with pytest.raises(ValueError, match="backdrop photos"):
+        replace(PRESETS["tiny"], backdrops=())
 
 
 def test_cli_frame_counts_with_a_preset_that_shortens_the_test_sequence(tmp_path):

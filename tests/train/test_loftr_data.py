@@ -184,15 +184,26 @@ def test_errors_name_the_problem(tmp_path, cereal_capture):
 
 
 def test_evaluation_photos_are_held_out_from_every_training_input():
-    """The real-photo evaluation must not see pixels the shipped weights were trained on: no training
-    homography photo and none of the photographs rendering may put on objects or backgrounds."""
-    from onepose_jax.data.objects import PHOTO_LICENSES
-    from onepose_jax.data.synth import load_bundled
+    """The held-out evaluation must not see pixels the shipped weights were trained on: the photographs of
+    the evaluation homographies and the textures and backgrounds of the validation objects are disjoint
+    from every training input (training homographies, training objects' textures and backgrounds)."""
+    from onepose_jax.data.objects import HELDOUT_PHOTO_LICENSES, PHOTO_LICENSES
+    from onepose_jax.data.scenes import BACKDROP_PHOTOS, HELDOUT_BACKDROPS
+    from onepose_jax.data.synth import PRESETS, for_split, load_bundled
     from onepose_jax.train.loftr_data import EVAL_PHOTOS, TRAIN_PHOTOS
 
-    textures = {o.spec.texture.split(":", 1)[1] for o in load_bundled("default").objects if ":" in o.spec.texture}
-    assert textures <= set(PHOTO_LICENSES)  # every bundled texture comes from the rendering pool
-    assert not set(EVAL_PHOTOS) & (set(TRAIN_PHOTOS) | set(PHOTO_LICENSES))
+    bundled = load_bundled("default")
+
+    def textures(split):
+        return {o.spec.texture.split(":", 1)[1] for o in bundled.split(split) if ":" in o.spec.texture}
+
+    config = PRESETS[bundled.preset]
+    training = set(TRAIN_PHOTOS) | textures("train") | set(for_split(config, "train").backdrops)
+    held_out = set(EVAL_PHOTOS) | textures("val") | set(for_split(config, "val").backdrops)
+    assert training <= set(PHOTO_LICENSES) and held_out <= set(HELDOUT_PHOTO_LICENSES)
+    assert not training & held_out
+    assert set(for_split(config, "train").backdrops) == set(BACKDROP_PHOTOS)
+    assert set(for_split(config, "val").backdrops) == set(HELDOUT_BACKDROPS)
     for name in EVAL_PHOTOS:  # each one is shipped with scikit-image and loads as a real photograph
         pair = homography_pair(photo_gray(name), np.random.default_rng(0), S, HomographyConfig())
         assert pair["image0"].shape == (S, S) and pair["image0"].std() > 0.02
