@@ -57,10 +57,11 @@ def _bundled_val_captures(out: Path) -> list[Path]:
 def _fmt(figures: dict) -> str:
     aucs = " ".join(f"{figures[k]:>6.3f}" if k in figures else f"{'-':>6}" for k in ("auc@5", "auc@10", "auc@20"))
     return (f"{figures['n_pairs']:>5} {figures['precision']:>9.3f} {figures['precision_pooled']:>7.3f} "
-            f"{figures['matches_per_pair']:>8.1f} {aucs}")
+            f"{figures['precision_strict']:>7.3f} {figures['matches_per_pair']:>8.1f} {aucs}")
 
 
-HEADER = f"{'pairs':>5} {'precision':>9} {'pooled':>7} {'matches':>8} {'AUC@5':>6} {'AUC@10':>6} {'AUC@20':>6}"
+HEADER = (f"{'pairs':>5} {'precision':>9} {'pooled':>7} {'at 1px':>7} {'matches':>8} {'AUC@5':>6} {'AUC@10':>6} "
+          f"{'AUC@20':>6}")
 
 
 def run(argv: list[str]) -> int:

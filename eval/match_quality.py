@@ -37,12 +37,14 @@ Matcher = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.nd
 
 @dataclass(frozen=True)
 class MatchQualityConfig:
-    """precision_px: reprojection error (px) below which a match is correct; occlusion_rel: relative depth
+    """precision_px: reprojection error (px) below which a match is correct; strict_px: the tighter bound of
+    `precision_strict` (sub-pixel quality of the matches, what a 0.5 px RANSAC needs); occlusion_rel: relative depth
     margin of the occlusion test (None = no test); ransac_px / ransac_conf: essential-matrix RANSAC (LoFTR
     0.5 px, 0.99999); auc_thresholds: pose AUC thresholds (deg); seed: cv2's RNG seed, set before each
     RANSAC so results do not depend on the order pairs are evaluated in."""
 
     precision_px: float = 3.0
+    strict_px: float = 1.0
     occlusion_rel: float | None = 0.2
     ransac_px: float = 0.5
     ransac_conf: float = 0.99999
@@ -307,8 +309,9 @@ def evaluate_pair(match: Matcher, pair: Mapping, config: MatchQualityConfig = DE
     err = match_errors(pair, kpts0, kpts1, config)
     rec = {"name": str(pair.get("name", "")), "n_matches": int(len(err)),
            "n_correct": int(np.sum(err < config.precision_px)), "n_unverifiable": int(np.sum(~np.isfinite(err))),
-           "seconds": seconds}
+           "n_correct_strict": int(np.sum(err < config.strict_px)), "seconds": seconds}
     rec["precision"] = rec["n_correct"] / rec["n_matches"] if rec["n_matches"] else 0.0
+    rec["precision_strict"] = rec["n_correct_strict"] / rec["n_matches"] if rec["n_matches"] else 0.0
     T10 = relative_transform(pair["T_cam1_obj"], pair["T_cam0_obj"])
     if not bool(pair["is_homography"]) and np.linalg.norm(T10[:3, 3]) > 0:
         est = estimate_relative_pose(kpts0, kpts1, pair["K0"], pair["K1"], config.ransac_px, config.ransac_conf,
@@ -327,6 +330,7 @@ def summarize(records: Sequence[dict], config: MatchQualityConfig = DEFAULT) -> 
     out = {"n_pairs": n,
            "precision": float(np.mean([r["precision"] for r in records])) if n else float("nan"),
            "precision_pooled": float(sum(r["n_correct"] for r in records) / max(m.sum(), 1)),
+           "precision_strict": float(np.mean([r["precision_strict"] for r in records])) if n else float("nan"),
            "matches_per_pair": float(m.mean()) if n else float("nan"),
            "median_matches": float(np.median(m)) if n else float("nan"),
            "seconds_per_pair": float(np.mean([r["seconds"] for r in records])) if n else float("nan")}

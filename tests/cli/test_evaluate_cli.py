@@ -10,7 +10,7 @@ from onepose_jax.eval import match_quality as mq
 
 def _rec(name, n, correct, pose=None):
     r = {"name": name, "n_matches": n, "n_correct": correct, "n_unverifiable": 0, "seconds": 0.0,
-         "precision": correct / n if n else 0.0}
+         "precision": correct / n if n else 0.0, "n_correct_strict": 0, "precision_strict": 0.0}
     if pose is not None:
         r["pose_err_deg"] = pose
     return r

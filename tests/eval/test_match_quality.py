@@ -62,8 +62,17 @@ def test_oracle_matcher_has_precision_one_and_random_matcher_is_low(rendered):
 
     for p in rendered:
         oracle = evaluate_pair(_supervision_oracle(p), p)
-        assert oracle["n_matches"] > 10 and oracle["precision"] == 1.0
+        assert oracle["n_matches"] > 10 and oracle["precision"] == 1.0 and oracle["precision_strict"] == 1.0
         assert evaluate_pair(random_matcher, p)["precision"] < 0.1
+
+        exact = _supervision_oracle(p)
+
+        def shifted(a, b, exact=exact):  # every match 2 px off: right at 3 px, wrong at 1 px
+            k0, k1, c = exact(a, b)
+            return k0, k1 + np.array([2.0, 0.0]), c
+
+        off = evaluate_pair(shifted, p)
+        assert off["precision"] == 1.0 and off["precision_strict"] == 0.0
 
 
 def test_unverifiable_matches_count_as_wrong(rendered):
