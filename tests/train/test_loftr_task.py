@@ -23,8 +23,6 @@ from onepose_jax.train.loftr_data import LoftrPairs, PairConfig
 from onepose_jax.train.loftr_task import LoftrTaskConfig, make_loftr_loss, sample_gt_matches
 from onepose_jax.train.loop import Task, train
 
-from ._fixed import FixedBatch
-
 SIZE = 64  # 8x8 coarse cells: tiny, but the GT, focal and fine paths are the real ones
 
 
@@ -51,6 +49,8 @@ def test_sample_gt_matches_draws_distinct_gt_cells():
 
 
 def test_loss_falls_on_a_fixed_batch(tmp_path):
+    from ._fixed import FixedBatch  # here, not at the top: this file also runs as the 4-device script
+
     cfg = LoftrTaskConfig(size=SIZE, num_fine=16)
     batch = _pairs(2)
     tcfg = TrainConfig(optim=OptimConfig(lr=2e-3, schedule="constant", clip_norm=0.5), batch_size=2, max_steps=30,
