@@ -16,7 +16,7 @@ WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
 #: name -> sha256 of the shipped model folder
 SHIPPED: dict[str, str] = {
-    "loftr_sfm_tiny": "c74fad6d5603235686cc243b3f8a953e94caad6aa65005fbbb0a9f5bad06ee08",  # step 1800, see README
+    "loftr_sfm_tiny": "8dd353c6aea919edbbeb4996974d3a247b4118fd9d0e0e1207380e1b23a36ab8",  # 3100 + 3600 updates, see README
 }
 
 
