@@ -149,25 +149,6 @@ def make_loftr_data(config: LoftrTaskConfig):
 # ------------------------------------------------------------------------------------------- validation
 
 
-@nnx.jit
-def _forward(model, image0, image1):
-    out = model(image0, image1)
-    return out.mkpts0_f, out.mkpts1_f, out.mconf, out.valid
-
-
-def jitted_matcher(model: nnx.Module):
-    """A LoFTR model (eval mode) as an eval/match_quality `Matcher`; the compiled forward is shared by every
-    model of the same structure and image size (validation does not recompile at each call)."""
-
-    def match(image0: np.ndarray, image1: np.ndarray):
-        a = jnp.asarray(image0, jnp.float32)[None, :, :, None]
-        b = jnp.asarray(image1, jnp.float32)[None, :, :, None]
-        k0, k1, conf, valid = (np.asarray(x)[0] for x in _forward(model, a, b))
-        return k0[valid], k1[valid], conf[valid]
-
-    return match
-
-
 def validation_pairs(config: LoftrTaskConfig) -> dict[str, list[dict]]:
     """Held-out pair sets: "rendered" (val objects, 10-40 degrees, object-centric crops) when `val_captures`
     are given, and "homography" (held-out photographs), both fixed by `val_seed` (eval/match_quality)."""
@@ -184,12 +165,12 @@ def validation_pairs(config: LoftrTaskConfig) -> dict[str, list[dict]]:
 def make_loftr_validate(config: LoftrTaskConfig, pair_sets: dict[str, list[dict]] | None = None):
     """`validate(model, step) -> {metric: float}`: match quality (precision at 3 px, matches and correct
     matches per pair, pose AUC on rendered pairs) of each held-out set, keys `<set>_<figure>`."""
-    from onepose_jax.eval.match_quality import evaluate_matchers
+    from onepose_jax.eval.match_quality import evaluate_matchers, loftr_matcher
 
     sets = validation_pairs(config) if pair_sets is None else pair_sets
 
     def validate(model, step):
-        report = evaluate_matchers({"loftr": jitted_matcher(model)}, sets)
+        report = evaluate_matchers({"loftr": loftr_matcher(model)}, sets)
         out = {}
         for name, figures in report["results"]["loftr"].items():
             for k, v in figures.items():
