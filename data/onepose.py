@@ -22,7 +22,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from onepose_jax.data.atomic import atomic_write_bytes  # re-exported: op.atomic_write_bytes
 from onepose_jax.data.validate import (  # re-exported: the public names of the capture layout
     RIGID_TOL,
     CaptureError,
@@ -33,6 +32,7 @@ from onepose_jax.data.validate import (  # re-exported: the public names of the 
     natural_sorted,
 )
 from onepose_jax.data.validate import natural_key as natural_key  # public, unused here
+from onepose_jax.ops.files import atomic_write_bytes  # re-exported: op.atomic_write_bytes
 
 BOX_FILE = "box3d_corners.txt"
 COLOR, INTRIN_CROP, POSES = "color", "intrin_ba", "poses_ba"

@@ -17,8 +17,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-from onepose_jax.data.atomic import atomic_write_bytes  # also used as R.atomic_write_bytes by eval/pictures
 from onepose_jax.eval import metrics as M
+from onepose_jax.ops.files import atomic_write_bytes  # also used as R.atomic_write_bytes by eval/pictures
 
 
 @dataclass(frozen=True)

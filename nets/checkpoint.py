@@ -9,21 +9,18 @@ Layout of a saved model directory:
 The tree holds the model's Param and BatchStat leaves (the persistent state, the same set the torch state_dict
 has); everything else (positional-encoding tables, RNG state) is rebuilt from the config. Configs are encoded as
 {"__dataclass__": "<module>:<qualname>", "fields": {...}} with tuples as {"__tuple__": [...]}, so nested frozen
-dataclasses come back with their own classes. Classes are only imported from trusted module prefixes
-(`onepose_jax.` by default), so a checkpoint cannot import arbitrary code.
+dataclasses come back with their own classes (`ops.files`, the project's one config codec). Classes are only
+imported from trusted module prefixes (`onepose_jax.` by default), so a checkpoint cannot import arbitrary code.
 
-Writes are atomic: everything goes to a hidden sibling directory that is renamed into place at the end.
+Writes are atomic (`ops.files.atomic_dir`): everything goes to a hidden sibling directory that is renamed into
+place at the end.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
-import importlib
 import json
-import os
-import shutil
-import uuid
 from pathlib import Path
 from typing import Any
 
@@ -31,72 +28,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+from onepose_jax.ops.files import TRUSTED_MODULES, atomic_dir, decode_config, encode_config, import_trusted
 
 FORMAT_VERSION = 1
 MANIFEST = "onepose_model.json"
 PARAMS_DIR = "params"
-TRUSTED_MODULES = ("onepose_jax.",)
 
 
 class CheckpointError(ValueError):
     """A checkpoint directory that is missing, malformed, or does not match its config (names the path)."""
-
-
-# ---------------------------------------------------------------------------------------------- config JSON
-
-
-def encode_config(config: Any) -> Any:
-    """JSON-ready encoding of a (nested) frozen dataclass config, keeping class names and tuples."""
-    if dataclasses.is_dataclass(config) and not isinstance(config, type):
-        cls = type(config)
-        return {"__dataclass__": f"{cls.__module__}:{cls.__qualname__}",
-                "fields": {f.name: encode_config(getattr(config, f.name)) for f in dataclasses.fields(config)}}
-    if isinstance(config, tuple):
-        return {"__tuple__": [encode_config(v) for v in config]}
-    if isinstance(config, list):
-        return [encode_config(v) for v in config]
-    if isinstance(config, dict):
-        if not all(isinstance(k, str) for k in config):
-            raise TypeError(f"config dict keys must be strings, got {list(config)[:3]}")
-        return {k: encode_config(v) for k, v in config.items()}
-    if config is None or isinstance(config, bool | int | float | str):
-        return config
-    raise TypeError(f"cannot encode config value of type {type(config).__name__}: {config!r:.60}")
-
-
-def _import_trusted(ref: str, trusted: tuple[str, ...]) -> Any:
-    module, _, qualname = ref.partition(":")
-    if not qualname or not any(module == t.rstrip(".") or module.startswith(t) for t in trusted):
-        raise CheckpointError(f"refusing to import {ref!r}: only modules under {list(trusted)} are trusted")
-    try:
-        obj = importlib.import_module(module)
-        for part in qualname.split("."):
-            obj = getattr(obj, part)
-    except (ImportError, AttributeError) as err:
-        raise CheckpointError(f"cannot import {ref!r}: {err}") from err
-    return obj
-
-
-def decode_config(data: Any, *, trusted_modules: tuple[str, ...] = TRUSTED_MODULES) -> Any:
-    """Inverse of `encode_config`: rebuild the dataclass instances (unknown or missing fields -> error)."""
-    if isinstance(data, dict) and "__dataclass__" in data:
-        cls = _import_trusted(data["__dataclass__"], trusted_modules)
-        if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)):
-            raise CheckpointError(f"{data['__dataclass__']} is not a dataclass")
-        fields = {f.name for f in dataclasses.fields(cls) if f.init}
-        given = data.get("fields", {})
-        unknown = sorted(set(given) - fields)
-        if unknown:
-            raise CheckpointError(f"config fields {unknown} are not fields of {cls.__qualname__} "
-                                  f"(it has {sorted(fields)})")
-        return cls(**{k: decode_config(v, trusted_modules=trusted_modules) for k, v in given.items()})
-    if isinstance(data, dict) and "__tuple__" in data:
-        return tuple(decode_config(v, trusted_modules=trusted_modules) for v in data["__tuple__"])
-    if isinstance(data, dict):
-        return {k: decode_config(v, trusted_modules=trusted_modules) for k, v in data.items()}
-    if isinstance(data, list):
-        return [decode_config(v, trusted_modules=trusted_modules) for v in data]
-    return data
 
 
 # ---------------------------------------------------------------------------------------------- arrays
@@ -120,29 +60,6 @@ def _flatten(tree: Any, prefix: tuple[str, ...] = ()) -> dict[tuple[str, ...], A
             out.update(_flatten(v, (*prefix, str(k))))
         return out
     return {prefix: tree}
-
-
-def _atomic_dir(path: Path, overwrite: bool, write) -> Path:
-    """Run `write(tmp_dir)` in a hidden sibling of `path`, then rename it to `path`."""
-    path = Path(path).absolute()
-    if path.exists() and not overwrite:
-        raise CheckpointError(f"{path}: already exists (pass overwrite=True to replace it)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
-    try:
-        tmp.mkdir()
-        write(tmp)
-        if path.exists():
-            old = path.parent / f".{path.name}.old-{uuid.uuid4().hex[:8]}"
-            os.replace(path, old)
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
-    return path
 
 
 def _write_params(directory: Path, tree: dict[str, Any]) -> None:
@@ -186,7 +103,7 @@ def save_params(path: str | Path, tree: Any, *, metadata: dict | None = None, ov
         _write_params(tmp, tree)
         (tmp / MANIFEST).write_text(text)
 
-    return _atomic_dir(Path(path), overwrite, write)
+    return atomic_dir(path, write, overwrite=overwrite, exists_error=CheckpointError)
 
 
 def _numpy_tree(tree: Any) -> Any:
@@ -247,7 +164,7 @@ def save_model(path: str | Path, model: nnx.Module, config: Any, *, metadata: di
         _write_params(tmp, tree)
         (tmp / MANIFEST).write_text(text)
 
-    return _atomic_dir(Path(path), overwrite, write)
+    return atomic_dir(path, write, overwrite=overwrite, exists_error=CheckpointError)
 
 
 def load_model(path: str | Path, *, trusted_modules: tuple[str, ...] = TRUSTED_MODULES, seed: int = 0,
@@ -266,8 +183,8 @@ def load_model(path: str | Path, *, trusted_modules: tuple[str, ...] = TRUSTED_M
         raise CheckpointError(f"{path}: sha256 {digest} differs from the expected {expected_sha256}")
     if not manifest.get("model") or manifest.get("config") is None:
         raise CheckpointError(f"{path}: holds a bare parameter tree (save_params); use load_params")
-    config = decode_config(manifest["config"], trusted_modules=trusted_modules)
-    cls = _import_trusted(manifest["model"], trusted_modules)
+    config = decode_config(manifest["config"], trusted_modules=trusted_modules, error=CheckpointError)
+    cls = import_trusted(manifest["model"], trusted_modules, CheckpointError)
     model = _shell(cls, config, seed)
     stored = _read_params(path)
     flat = nnx.to_flat_state(nnx.state(model, (nnx.Param, nnx.BatchStat)))

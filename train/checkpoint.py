@@ -17,13 +17,7 @@ from typing import Any
 
 import jax
 import orbax.checkpoint as ocp
-from onepose_jax.data.atomic import atomic_write_bytes
 from orbax.checkpoint import checkpoint_managers as ocm
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write `text` (UTF-8) to `path` atomically and flushed to disk (`data.atomic.atomic_write_bytes`)."""
-    atomic_write_bytes(path, text.encode(), fsync=True)
 
 
 class Checkpointer:

@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from onepose_jax.train.checkpoint import atomic_write_text
+from onepose_jax.ops.files import atomic_write_text
 
 
 def _summary_writer(logdir: Path) -> Any | None:

@@ -22,9 +22,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 from jax.sharding import Mesh
+from onepose_jax.ops.files import atomic_write_text, encode_config
 from onepose_jax.train import parallel
-from onepose_jax.train.checkpoint import Checkpointer, atomic_write_text
-from onepose_jax.train.config import TrainConfig, config_to_dict
+from onepose_jax.train.checkpoint import Checkpointer
+from onepose_jax.train.config import TrainConfig
 from onepose_jax.train.logging import RunLogger
 from onepose_jax.train.optim import make_optimizer, make_schedule
 from onepose_jax.train.step import LossFn, make_train_step, merge_model, split_model
@@ -170,8 +171,9 @@ def _host_batch(data: DataSource, cfg: TrainConfig, step: int, rows: slice) -> A
 
 
 def _without_cosmetic(full_cfg: dict[str, Any]) -> dict[str, Any]:
-    train_part = {k: v for k, v in full_cfg.get("train", {}).items() if k not in _COSMETIC}
-    return {**full_cfg, "train": train_part}
+    train = full_cfg.get("train", {})
+    fields = {k: v for k, v in train.get("fields", {}).items() if k not in _COSMETIC}
+    return {**full_cfg, "train": {**train, "fields": fields}}
 
 
 def _check_config(workdir: Path, full_cfg: dict[str, Any]) -> None:
@@ -198,7 +200,8 @@ def train(
     """
     mesh = parallel.make_mesh() if mesh is None else mesh
     workdir = Path(cfg.workdir)
-    full_cfg = {"train": config_to_dict(cfg), "extra": extra_config or {}}
+    # one config codec (ops.files): `decode_config(config.json["train"])` gives the TrainConfig back
+    full_cfg = json.loads(json.dumps({"train": encode_config(cfg), "extra": extra_config or {}}))
     is_main = jax.process_index() == 0
     if is_main:
         _check_config(workdir, full_cfg)

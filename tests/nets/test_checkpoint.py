@@ -13,8 +13,6 @@ from onepose_jax.nets.checkpoint import (
     MANIFEST,
     CheckpointError,
     checkpoint_sha256,
-    decode_config,
-    encode_config,
     load_model,
     load_params,
     read_manifest,
@@ -76,19 +74,6 @@ def _perturbed(config, seed=3):
     model = Net(config, rngs=nnx.Rngs(seed))
     model.bn.mean[...] = np.arange(config.inner.width, dtype=np.float32)  # a BatchStat that is not the init
     return model
-
-
-def test_config_json_round_trip():
-    cfg = NetConfig(InnerConfig(8, ("self",) * 3), depth=5, max_matches=7, flag=False)
-    data = json.loads(json.dumps(encode_config(cfg)))
-    back = decode_config(data, trusted_modules=TRUSTED)
-    assert back == cfg and isinstance(back.inner.names, tuple) and type(back.inner) is InnerConfig
-
-
-def test_config_from_untrusted_module_is_refused():
-    data = {"__dataclass__": "os:system", "fields": {}}
-    with pytest.raises(CheckpointError, match="refusing to import 'os:system'"):
-        decode_config(data)
 
 
 def test_save_load_model_round_trip(tmp_path):

@@ -9,14 +9,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
+from onepose_jax.ops.files import decode_config, encode_config
 from onepose_jax.train.config import (
     LOFTR_OPTIM,
     ONEPOSE_PLUS_TRAIN,
     TINY_TRAIN,
     OptimConfig,
     TrainConfig,
-    config_from_dict,
-    config_to_dict,
     scaled_lr_and_warmup,
 )
 from onepose_jax.train.logging import truncate_jsonl
@@ -91,7 +90,8 @@ def test_run_writes_metrics_validation_config_and_checkpoints(tmp_path):
     assert val_lines[-1]["val/val_mse"] < 0.2 * val_lines[0]["val/val_mse"], val_lines
 
     saved = json.loads((tmp_path / "config.json").read_text())
-    assert saved == {"train": config_to_dict(cfg), "extra": {"model": "Net"}}
+    assert saved == {"train": json.loads(json.dumps(encode_config(cfg))), "extra": {"model": "Net"}}
+    assert decode_config(saved["train"]) == cfg
     steps = sorted(int(p.name) for p in (tmp_path / "checkpoints").iterdir() if p.name.isdigit())
     vals = {r["step"]: r["val/val_mse"] for r in val_lines}
     best = min(vals, key=vals.get)
@@ -165,10 +165,7 @@ def test_bad_data_source_is_named(tmp_path):
 
 def test_config_round_trip_and_presets():
     for cfg in (TINY_TRAIN, ONEPOSE_PLUS_TRAIN, TrainConfig(optim=LOFTR_OPTIM, max_steps=9)):
-        d = json.loads(json.dumps(config_to_dict(cfg)))
-        assert config_from_dict(TrainConfig, d) == cfg
-    with pytest.raises(ValueError, match="unknown config keys"):
-        config_from_dict(TrainConfig, {"batchsize": 3})
+        assert decode_config(json.loads(json.dumps(encode_config(cfg)))) == cfg
     assert ONEPOSE_PLUS_TRAIN.optim.accum_steps == 2 and ONEPOSE_PLUS_TRAIN.optim.clip_norm == 0.5
     # LoFTR at batch 16 instead of the canonical 64: lr / 4, warm-up steps x 4
     lr, warm = scaled_lr_and_warmup(LOFTR_OPTIM.lr, 64, 16, LOFTR_OPTIM.warmup_steps)

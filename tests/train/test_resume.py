@@ -156,7 +156,7 @@ def test_sigkill_then_resume_is_bit_exact(tmp_path, reference_run):
     ref_steps = [r["step"] for r in _train_lines(ref / "metrics.jsonl") if "loss" in r]
     assert ref_steps == list(range(1, TOTAL + 1))
     cfg = json.loads((killed / "config.json").read_text())
-    assert cfg["train"]["seed"] == 3 and cfg["extra"] == {"net": "tiny"}
+    assert cfg["train"]["fields"]["seed"] == 3 and cfg["extra"] == {"net": "tiny"}
 
 
 @pytest.mark.slow
