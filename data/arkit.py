@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 from onepose_jax.data import onepose as op
 from onepose_jax.data.crop import ONEPOSE_CROP, crop_from_corners
-from onepose_jax.data.pinhole import project_points  # also arkit.project_points, as before
+from onepose_jax.ops.geometry import project_points, quat_wxyz_to_matrix
 
 #: ARKit cameras look down -z with y up; OpenCV looks down +z with y down (``R @ diag(1, -1, -1)``).
 ARKIT_TO_OPENCV = np.diag([1.0, -1.0, -1.0])
@@ -43,20 +43,6 @@ def box_corners_from_extents(extents: np.ndarray) -> np.ndarray:
         dtype=np.float64,
     )
     return signs * e * 0.5
-
-
-def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation [3, 3] of a quaternion (w, x, y, z), normalised first (as ``transforms3d.quaternions.quat2mat``)."""
-    w, x, y, z = np.asarray(q, dtype=np.float64)
-    n = w * w + x * x + y * y + z * z
-    if not np.isfinite(n) or n < 1e-12:
-        raise ValueError(f"quaternion {q!r} has zero or non-finite norm")
-    s = 2.0 / n
-    return np.array([
-        [1 - s * (y * y + z * z), s * (x * y - w * z), s * (x * z + w * y)],
-        [s * (x * y + w * z), 1 - s * (x * x + z * z), s * (y * z - w * x)],
-        [s * (x * z - w * y), s * (y * z + w * x), 1 - s * (x * x + y * y)],
-    ])
 
 
 def _rigid(R: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -20,7 +20,7 @@ import numpy as np
 from onepose_jax.data import onepose as op
 from onepose_jax.data.arkit import BOX_RANGE, box_corners_from_extents, write_full_frame
 from onepose_jax.data.crop import ONEPOSE_CROP
-from onepose_jax.data.pinhole import project_points
+from onepose_jax.ops.geometry import project_points
 
 #: COLMAP models whose distortion OpenCV's ``cv2.undistort`` models exactly: name -> (k1, k2, p1, p2, ...)
 #: built from the model's extra parameters.

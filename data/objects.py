@@ -36,7 +36,7 @@ PHOTO_LICENSES = {
 }
 
 # skimage.data photographs kept for evaluation only: textures and backgrounds of the bundled validation
-# objects (`data/scenes.HELDOUT_BACKDROPS`) and the evaluation homographies (`train.homography.EVAL_PHOTOS`).
+# objects (`data/scenes.HELDOUT_BACKDROPS`) and the evaluation homographies (`data.homography.EVAL_PHOTOS`).
 # No training input uses them (tests/train/test_loftr_data.py checks it).
 HELDOUT_PHOTO_LICENSES = {
     "cell": "CC0 (Paul Mueller, quantitative phase image)",
@@ -106,7 +106,7 @@ class ObjectSpec:
 
 
 @dataclass
-class ObjectModel:
+class RenderObject:
     """A built object: parts (mesh, material, T_obj_part [4,4]) in the object frame and its annotated box.
 
     extent [3]: box side lengths (m); box3d_corners [8,3]: corners at ±extent/2 in the OnePose order.
@@ -298,7 +298,7 @@ def _bounds(parts) -> tuple[np.ndarray, np.ndarray]:
     return allp.min(axis=0), allp.max(axis=0)
 
 
-def build_object(spec: ObjectSpec) -> ObjectModel:
+def build_object(spec: ObjectSpec) -> RenderObject:
     """Build the parts of ``spec`` in the object frame, scaled so the largest box extent is ``spec.size_m``.
 
     Deterministic: the same spec always gives the same meshes, materials and box.
@@ -327,4 +327,4 @@ def build_object(spec: ObjectSpec) -> ObjectModel:
         placed.append((m, mat, T2))
     lo2, hi2 = _bounds(placed)
     extent = hi2 - lo2
-    return ObjectModel(spec=spec, parts=placed, extent=extent, box3d_corners=box_corners(extent))
+    return RenderObject(spec=spec, parts=placed, extent=extent, box3d_corners=box_corners(extent))

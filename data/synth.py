@@ -23,9 +23,9 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+from onepose_jax.ops.geometry import project, transform_points
 
-from .objects import ObjectModel, ObjectSpec, build_object
-from .pinhole import project_points
+from .objects import ObjectSpec, RenderObject, build_object
 from .render import Drawable, Renderer
 from .scenes import (
     BACKDROP_PHOTOS,
@@ -116,13 +116,6 @@ def full_intrinsics(config: CaptureConfig) -> np.ndarray:
     return np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
 
 
-def project(K: np.ndarray, T_cam_obj: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Pixels [n,2] of object points [n,3] seen by camera K [3,3] at pose T_cam_obj [4,4]."""
-    if np.any(points @ T_cam_obj[2, :3] + T_cam_obj[2, 3] <= 0):
-        raise ValueError("a point lies behind the camera")
-    return project_points(K, T_cam_obj, points)
-
-
 def plan_sequences(spec: ObjectSpec, seed: int) -> list[SequencePlan]:
     """Reference and test scene choices: different background and lighting, each drawn from the seed."""
     base = [int(seed), zlib.crc32(spec.name.encode())]
@@ -133,7 +126,7 @@ def plan_sequences(spec: ObjectSpec, seed: int) -> list[SequencePlan]:
             for k in range(2)]
 
 
-def _mesh_ply(model: ObjectModel, path: Path) -> float:
+def _mesh_ply(model: RenderObject, path: Path) -> float:
     """Write the object's mesh (object frame, m) as PLY; returns its diameter (largest vertex distance)."""
     import trimesh
 
@@ -167,7 +160,7 @@ def _mask_png(label: np.ndarray) -> np.ndarray:
     return np.where(label == LABEL_OBJECT, 255, 0).astype(np.uint8)
 
 
-def render_sequence(renderer: Renderer, model: ObjectModel, plan: SequencePlan, seq_dir: Path,
+def render_sequence(renderer: Renderer, model: RenderObject, plan: SequencePlan, seq_dir: Path,
                     config: CaptureConfig, *, frames: int | None = None) -> dict:
     """Render and write one sequence of ``frames`` frames (None = ``config.frames``); returns a summary dict
     (frames, scene choices, mean box size)."""
@@ -195,7 +188,9 @@ def render_sequence(renderer: Renderer, model: ObjectModel, plan: SequencePlan, 
     write_intrinsics_txt(seq_dir, K)
     widths = []
     for i, T in enumerate(poses):
-        corners_2d = project(K, T, model.box3d_corners)
+        corners_2d, z = project(K, transform_points(T, model.box3d_corners))
+        if np.any(z <= 0):
+            raise ValueError(f"{plan.name} frame {i}: a box corner lies behind the camera")
         bc = crop_from_corners(corners_2d, config.crop_size)
         K_crop = bc.intrinsics(K)
         full = renderer.render(drawables, K, T, (w, h), light, background=bg_colour, supersample=config.supersample)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import trimesh
-from onepose_jax.data.pinhole import project_points
+from onepose_jax.ops.geometry import assert_rigid, project, rotation_error_deg
 from scipy.spatial import cKDTree
 
 # Length units the reference accepts for poses (`metric_utils.py:query_pose_error`), as cm per unit.
@@ -55,30 +55,10 @@ def pose_matrix(R: np.ndarray, t: Sequence[float]) -> np.ndarray:
 
 
 def as_pose(T: np.ndarray, name: str = "pose", tol: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
-    """Validate a rigid transform (4, 4) or (3, 4); returns (R (3, 3), t (3,)) as float64.
-
-    Raises ValueError naming `name` for a wrong shape, non-finite entries or a non-rotation block.
-    """
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape not in ((4, 4), (3, 4)):
-        raise ValueError(f"{name} must be a 4x4 or 3x4 transform, got shape {T.shape}")
-    if not np.all(np.isfinite(T)):
-        raise ValueError(f"{name} has non-finite entries")
-    R, t = T[:3, :3], T[:3, 3]
-    if np.abs(R.T @ R - np.eye(3)).max() > tol or np.linalg.det(R) <= 0:
-        raise ValueError(f"{name} is not a rigid transform: its 3x3 block is not a rotation (tol {tol})")
-    return R, t
-
-
-def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
-    """Angle of R_est R_gt^T in degrees, from the trace (SPEC.md section 4).
-
-    The reference clamps the trace at 3 only (`min(trace, 3)`); we also clamp at -1 so a 180-degree
-    flip with rounding below -1 gives 180 instead of NaN. Returns a float in [0, 180].
-    """
-    trace = np.trace(np.asarray(R_est, np.float64) @ np.asarray(R_gt, np.float64).T)
-    trace = min(max(trace, -1.0), 3.0)
-    return float(np.rad2deg(np.arccos((trace - 1.0) / 2.0)))
+    """Validate a rigid transform (4, 4) or (3, 4) with the one rigidity check (`ops.geometry.assert_rigid`);
+    returns (R (3, 3), t (3,)) as float64. Raises ValueError naming `name` and what is wrong."""
+    T = assert_rigid(T, tol=tol, name=name, allow_3x4=True)
+    return T[:3, :3], T[:3, 3]
 
 
 def pose_errors(T_est: np.ndarray | None, T_gt: np.ndarray, unit: str = "m") -> tuple[float, float]:
@@ -93,7 +73,7 @@ def pose_errors(T_est: np.ndarray | None, T_gt: np.ndarray, unit: str = "m") -> 
         return float("inf"), float("inf")
     R_est, t_est = as_pose(T_est, "T_est")
     t_err = float(np.linalg.norm(t_est - t_gt)) * _CM_PER_UNIT[unit]
-    return rotation_error_deg(R_est, R_gt), t_err
+    return float(rotation_error_deg(R_est, R_gt)), t_err
 
 
 def cm_degree_success(R_err_deg: float, t_err_cm: float, k: float) -> bool:
@@ -138,24 +118,16 @@ def adds_error(points: np.ndarray, T_est: np.ndarray | None, T_gt: np.ndarray) -
     return float(dist.mean())
 
 
-def project(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Pinhole projection of camera-frame points [N, 3] with K (3, 3); returns pixels [N, 2]."""
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3):
-        raise ValueError(f"intrinsics K must be 3x3, got shape {K.shape}")
-    return project_points(K, np.eye(4), points_cam)  # camera frame: identity pose
-
-
 def proj2d_error(points: np.ndarray, T_est: np.ndarray | None, T_gt: np.ndarray, K_full: np.ndarray) -> float:
     """Proj2D: mean pixel distance of model points [N, 3] projected with T_est vs T_gt; inf if failed.
 
     K_full (3, 3) must be the full-image intrinsics (`intrin/`), not the crop's (SPEC.md section 4).
     """
     points = _model_points(points)
-    gt = project(_transform(points, T_gt, "T_gt"), K_full)
+    gt = project(K_full, _transform(points, T_gt, "T_gt"))[0]
     if T_est is None:
         return float("inf")
-    est = project(_transform(points, T_est, "T_est"), K_full)
+    est = project(K_full, _transform(points, T_est, "T_est"))[0]
     return float(np.linalg.norm(est - gt, axis=1).mean())
 
 

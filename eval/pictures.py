@@ -19,6 +19,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from onepose_jax.eval import metrics as M
 from onepose_jax.eval import report as R
+from onepose_jax.ops import geometry as G
 
 GT_COLOR = (0, 255, 0)  # green, as in the OnePose++ paper's figures
 EST_COLOR = (0, 0, 255)  # blue
@@ -87,7 +88,7 @@ def draw_box(
         raise ValueError(f"box corners must be [8, 3], got shape {corners_obj.shape}")
     Rm, t = M.as_pose(T_cam_obj, "T_cam_obj")
     cam = corners_obj @ Rm.T + t
-    uv = M.project(cam, K)
+    uv = G.project(K, cam)[0]
     h, w = image.shape[:2]
     lo, hi = np.array([-w, -h], float), np.array([2 * w, 2 * h], float)
     for i, j in BOX_EDGES:
@@ -189,7 +190,7 @@ def draw_matches_2d3d(
     Rm, t = M.as_pose(T_cam_obj, "T_cam_obj")
     cam = pts_3d @ Rm.T + t
     front = cam[:, 2] > 0
-    proj = M.project(np.where(front[:, None], cam, 1.0), K)
+    proj = G.project(K, np.where(front[:, None], cam, 1.0))[0]
     err = np.where(front, np.linalg.norm(proj - kpts_2d, axis=1), np.inf)
     colors = _colors(np.minimum(err, max_error_px), "RdYlGn_r", 0.0, max_error_px)
     for k, p, c, ok in zip(kpts_2d, proj, colors, front, strict=True):

@@ -17,7 +17,7 @@ from typing import Literal, NamedTuple
 
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
-from onepose_jax.ops.geometry import backproject, invert, project, relative_pose, transform_points
+from onepose_jax.ops.geometry import invert, relative_pose, warp_with_depth
 
 
 @dataclass(frozen=True)
@@ -74,66 +74,10 @@ def coarse_grid(hw: tuple[int, int], stride: int, dtype=jnp.float32) -> Float[Ar
     return (stride * jnp.stack([cols.reshape(-1), rows.reshape(-1)], -1)).astype(dtype)
 
 
-def _lookup(depth: Array, x: Array, y: Array) -> tuple[Array, Array]:
-    """Depth at integer pixels `(x, y)`; returns `(value, inside)` with 0 outside the map."""
-    h, w = depth.shape
-    inside = (x >= 0) & (x < w) & (y >= 0) & (y < h)
-    value = depth[jnp.clip(y, 0, h - 1), jnp.clip(x, 0, w - 1)]
-    return jnp.where(inside, value, jnp.zeros_like(value)), inside
-
-
 def _to_int(x: Array, lo: float, hi: float) -> Array:
-    """Float pixel/cell coordinates to int32, clipped to `[lo, hi]` first (NaN -> lo) so the cast is defined."""
+    """Float cell coordinates to int32, clipped to `[lo, hi]` first (NaN -> lo) so the cast is defined."""
     x = jnp.where(jnp.isfinite(x), x, lo)
     return jnp.clip(x, lo, hi).astype(jnp.int32)
-
-
-def warp_points_with_depth(
-    kpts0: Float[Array, "N 2"],
-    depth0: Float[Array, "H0 W0"],
-    depth1: Float[Array, "H1 W1"],
-    K0: Float[Array, "3 3"],
-    K1: Float[Array, "3 3"],
-    T_cam1_cam0: Float[Array, "4 4"],
-    *,
-    depth_consistency_thr: float | None = 0.2,
-    z_eps: float = 1e-4,
-    warped_depth_lookup: Literal["floor", "round"] = "floor",
-) -> tuple[Float[Array, "N 2"], Bool[Array, " N"]]:
-    """Warp pixels of view 0 into view 1 with view 0's depth (LoFTR `warp_kpts`, one pair).
-
-    `kpts0` `[N, 2]` pixels (x, y) of view 0, depth read at the rounded pixel; `depth0`/`depth1` metric depth
-    maps (0 = no depth); `T_cam1_cam0` maps camera 0 to camera 1. Returns the warped pixels `[N, 2]`
-    (`(K1 X)[:2] / ((K1 X)[2] + z_eps)`, computed for every point) and `valid` `[N]`: source depth non-zero,
-    warped depth `z > 0`, inside `0 < x < W1 - 1, 0 < y < H1 - 1` (strict, as LoFTR), and, unless
-    `depth_consistency_thr` is None, `|(d1 - z) / d1| < thr` with `d1` read from `depth1` at the warped pixel.
-    """
-    kpts0 = jnp.asarray(kpts0)
-    depth0, depth1 = jnp.asarray(depth0), jnp.asarray(depth1)
-    if kpts0.ndim != 2 or kpts0.shape[-1] != 2:
-        raise ValueError(f"kpts0 must have shape [N, 2] (pixel x, y), got {tuple(kpts0.shape)}")
-    for name, d in (("depth0", depth0), ("depth1", depth1)):
-        if d.ndim != 2:
-            raise ValueError(f"{name} must be a depth map [H, W], got shape {tuple(d.shape)}")
-    if warped_depth_lookup not in ("floor", "round"):
-        raise ValueError(f"warped_depth_lookup must be 'floor' or 'round', got {warped_depth_lookup!r}")
-    h0, w0 = depth0.shape
-    h1, w1 = depth1.shape
-    k_long = jnp.round(kpts0)  # half to even, like torch.round
-    d0, _ = _lookup(depth0, _to_int(k_long[:, 0], -1, w0), _to_int(k_long[:, 1], -1, h0))
-    nonzero = d0 != 0
-    pts_cam0 = backproject(K0, kpts0, d0)
-    pts_cam1 = transform_points(T_cam1_cam0, pts_cam0)
-    w_kpts0, z = project(K1, pts_cam1, z_eps=z_eps)
-    x, y = w_kpts0[:, 0], w_kpts0[:, 1]
-    covisible = (x > 0) & (x < w1 - 1) & (y > 0) & (y < h1 - 1)
-    valid = nonzero & covisible & (z > 0)
-    if depth_consistency_thr is not None:
-        pick = jnp.floor if warped_depth_lookup == "floor" else jnp.round
-        d1, _ = _lookup(depth1, _to_int(pick(x), -1, w1), _to_int(pick(y), -1, h1))
-        rel = (d1 - z) / jnp.where(d1 != 0, d1, jnp.ones_like(d1))
-        valid = valid & (d1 != 0) & (jnp.abs(rel) < depth_consistency_thr)
-    return w_kpts0, valid
 
 
 def _nearest_cell(w_kpts: Array, stride: int, hw_c: tuple[int, int]) -> tuple[Array, Array]:
@@ -179,14 +123,12 @@ def coarse_supervision(
     dtype = jnp.result_type(jnp.asarray(depth0).dtype, jnp.asarray(K0).dtype, jnp.float32)
     T_cam1_cam0 = relative_pose(jnp.asarray(T_cam1_obj, dtype), jnp.asarray(T_cam0_obj, dtype))
     T_cam0_cam1 = invert(T_cam1_cam0)
-    warp = dict(
-        depth_consistency_thr=config.depth_consistency_thr,
-        z_eps=config.z_eps,
-        warped_depth_lookup=config.warped_depth_lookup,
-    )
+    # the one depth warp and occlusion rule (ops.geometry), with LoFTR's epsilon and truncated lookup
+    warp = dict(rel_thr=config.depth_consistency_thr, z_eps=config.z_eps, lookup=config.warped_depth_lookup)
+    depth0, depth1 = jnp.asarray(depth0), jnp.asarray(depth1)
     grid0, grid1 = coarse_grid(hw0, s, dtype), coarse_grid(hw1, s, dtype)
-    w_kpts0, valid0 = warp_points_with_depth(grid0, depth0, depth1, K0, K1, T_cam1_cam0, **warp)
-    w_kpts1, valid1 = warp_points_with_depth(grid1, depth1, depth0, K1, K0, T_cam0_cam1, **warp)
+    w_kpts0, valid0 = warp_with_depth(grid0, depth0, K0, K1, T_cam1_cam0, depth1, **warp)
+    w_kpts1, valid1 = warp_with_depth(grid1, depth1, K1, K0, T_cam0_cam1, depth0, **warp)
 
     nearest1, inside0 = _nearest_cell(w_kpts0, s, hw1_c)  # [L0] cell of image 1
     nearest0, inside1 = _nearest_cell(w_kpts1, s, hw0_c)  # [L1] cell of image 0

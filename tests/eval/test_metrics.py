@@ -6,6 +6,7 @@ import trimesh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from onepose_jax.eval import metrics as M
+from onepose_jax.ops import geometry as G
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -46,16 +47,16 @@ def test_rotation_error_recovers_the_angle(angle):
 
 def test_180_degree_flip_is_180_not_nan():
     R_flip = np.diag([1.0, -1.0, -1.0])
-    assert M.rotation_error_deg(R_flip, np.eye(3)) == 180.0
+    assert G.rotation_error_deg(R_flip, np.eye(3)) == 180.0
     # rounding can push the trace just below -1; without the lower clamp arccos would be NaN
-    assert M.rotation_error_deg(R_flip * (1 + 1e-12), np.eye(3)) == 180.0
+    assert G.rotation_error_deg(R_flip * (1 + 1e-12), np.eye(3)) == 180.0
     T = _pose((0.0, 180.0, 0.0))
     assert M.pose_errors(T, _pose())[0] == pytest.approx(180.0, abs=1e-9)
 
 
 def test_trace_above_three_is_clamped_to_zero_error():
     # SPEC 4: min(trace, 3); a rotation with rounding slightly above trace 3 is 0 degrees, not NaN
-    assert M.rotation_error_deg(np.eye(3) * (1 + 1e-12), np.eye(3)) == 0.0
+    assert G.rotation_error_deg(np.eye(3) * (1 + 1e-12), np.eye(3)) == 0.0
 
 
 def test_translation_error_units():
@@ -114,11 +115,11 @@ def test_proj2d_of_a_sideways_shift():
 
 
 def test_bad_poses_and_points_are_named():
-    with pytest.raises(ValueError, match="T_gt must be a 4x4"):
+    with pytest.raises(ValueError, match="T_gt: expected a 4x4 or 3x4 rigid transform"):
         M.pose_errors(np.eye(4), np.eye(3))
-    with pytest.raises(ValueError, match="T_est is not a rigid"):
+    with pytest.raises(ValueError, match="T_est: rotation is not orthonormal"):
         M.pose_errors(np.diag([2.0, 2.0, 2.0, 1.0]), np.eye(4))
-    with pytest.raises(ValueError, match="T_est has non-finite"):
+    with pytest.raises(ValueError, match="T_est: pose has non-finite"):
         M.pose_errors(np.full((4, 4), np.nan), np.eye(4))
     with pytest.raises(ValueError, match="model points"):
         M.add_error(np.zeros((0, 3)), np.eye(4), np.eye(4))
@@ -280,7 +281,7 @@ def test_rotation_error_is_the_relative_angle(rv_delta, rv_gt):
     R_gt = Rotation.from_rotvec(rv_gt).as_matrix()
     delta = Rotation.from_rotvec(rv_delta)
     R_est = delta.as_matrix() @ R_gt
-    err = M.rotation_error_deg(R_est, R_gt)
+    err = G.rotation_error_deg(R_est, R_gt)
     assert np.isfinite(err) and 0.0 <= err <= 180.0
     assert err == pytest.approx(np.rad2deg(delta.magnitude()), abs=1e-5)
-    assert M.rotation_error_deg(R_gt, R_est) == pytest.approx(err, abs=1e-9)  # symmetric
+    assert G.rotation_error_deg(R_gt, R_est) == pytest.approx(err, abs=1e-9)  # symmetric

@@ -236,3 +236,104 @@ def test_batched_and_vmapped_agree():
         np.asarray(jax.vmap(g.matrix_to_axis_angle)(R)),
         atol=1e-6,
     )
+
+
+# ---------------------------------------------------------------- numpy and JAX: one geometry, two array kinds
+
+
+def test_project_points_matches_the_pinhole_formula_in_float64():
+    rng = np.random.default_rng(0)
+    T = _random_T(rng)
+    T[:3, 3] = [0.05, -0.02, 1.5]
+    K, X = _K(), rng.uniform(-0.2, 0.2, (20, 3))
+    cam = X @ T[:3, :3].T + T[:3, 3]
+    expected = np.stack([K[0, 0] * cam[:, 0] / cam[:, 2] + K[0, 2], K[1, 1] * cam[:, 1] / cam[:, 2] + K[1, 2]], 1)
+    uv = g.project_points(K, T, X)
+    assert isinstance(uv, np.ndarray) and uv.dtype == np.float64 and uv.shape == (20, 2)
+    np.testing.assert_allclose(uv, expected, rtol=0, atol=1e-9)
+    # the reference's order of products ([K | 0] @ T @ X_h, its `reproj`) gives the same pixels to round-off
+    x = (np.concatenate([K, np.zeros((3, 1))], 1) @ T) @ np.concatenate([X, np.ones((20, 1))], 1).T
+    np.testing.assert_allclose(uv, (x[:2] / x[2:]).T, rtol=0, atol=1e-9)
+
+
+def test_numpy_and_jax_inputs_give_the_same_geometry():
+    """Every function of the module is one code path for both array kinds: numpy in, float64 numpy out; JAX in,
+    JAX out (float64 here under x64), equal to round-off. A numpy-only copy that drifted would fail this."""
+    rng = np.random.default_rng(1)
+    T0, T1 = _random_T(rng), _random_T(rng)
+    K, X = _K(), rng.normal(size=(12, 3)) + [0.0, 0.0, 6.0]
+    R0, R1 = T0[:3, :3], T1[:3, :3]
+    q = rng.normal(size=(5, 4))
+    cases = {
+        "invert": (g.invert, (T0,)),
+        "relative_pose": (g.relative_pose, (T1, T0)),
+        "transform_points": (g.transform_points, (T0, X)),
+        "project_points": (g.project_points, (K, np.eye(4), X)),
+        "rotation_error_deg": (g.rotation_error_deg, (R0, R1)),
+        "quat_wxyz_to_matrix": (g.quat_wxyz_to_matrix, (q,)),
+        "matrix_to_quat_wxyz": (g.matrix_to_quat_wxyz, (np.stack([R0, R1]),)),
+        "camera_center": (g.camera_center, (T0,)),
+    }
+    with jax.enable_x64(True):
+        for name, (fn, args) in cases.items():
+            out_np = fn(*args)
+            out_jx = fn(*(jnp.asarray(a) for a in args))
+            assert isinstance(out_np, np.ndarray | np.floating) and not isinstance(out_np, jax.Array), name
+            assert isinstance(out_jx, jax.Array), name
+            np.testing.assert_allclose(out_np, np.asarray(out_jx), rtol=1e-12, atol=1e-12, err_msg=name)
+    with pytest.raises(ValueError, match="zero or non-finite norm"):
+        g.quat_wxyz_to_matrix(np.zeros(4))
+
+
+def _wall_pair(z0=2.0, z1=2.0):
+    """Camera 0 looks at a fronto-parallel wall at depth z0; camera 1 is camera 0 moved 0.1 m along x."""
+    K = np.array([[50.0, 0.0, 31.5], [0.0, 50.0, 23.5], [0.0, 0.0, 1.0]])
+    depth0 = np.full((48, 64), z0)
+    depth1 = np.full((48, 64), z1)
+    T_10 = np.eye(4)
+    T_10[0, 3] = -0.1  # x_cam1 = x_cam0 - 0.1: the wall shifts by 50 * 0.1 / 2 = 2.5 px to the left
+    return K, depth0, depth1, T_10
+
+
+def test_warp_with_depth_and_the_occlusion_rule():
+    K, d0, d1, T_10 = _wall_pair()
+    kpts = np.array([[10.0, 10.0], [30.0, 20.0], [1.0, 5.0], [63.0, 40.0]])
+    w, valid = g.warp_with_depth(kpts, d0, K, K, T_10, d1)
+    np.testing.assert_allclose(w, kpts - [2.5, 0.0], atol=1e-12)
+    # (1, 5) warps to x = -1.5 (outside view 1); the others are seen
+    np.testing.assert_array_equal(valid, [True, True, False, True])
+    # an occluder 30 % nearer, a surface 30 % farther, and background (depth 0) all fail the rule...
+    for other in (0.7 * d1, 1.3 * d1, 0.0 * d1):
+        _, v = g.warp_with_depth(kpts, d0, K, K, T_10, other)
+        assert not v.any()
+    # ...while 10 % off passes at the default 20 % and fails at 5 %
+    _, v = g.warp_with_depth(kpts, d0, K, K, T_10, 1.1 * d1)
+    np.testing.assert_array_equal(v, [True, True, False, True])
+    _, v = g.warp_with_depth(kpts, d0, K, K, T_10, 1.1 * d1, rel_thr=0.05)
+    assert not v.any()
+    # no depth at the source pixel -> invalid; rel_thr=None skips the rule but keeps the bounds
+    d0_hole = d0.copy()
+    d0_hole[10, 10] = 0.0
+    _, v = g.warp_with_depth(kpts, d0_hole, K, K, T_10, 0.0 * d1, rel_thr=None)
+    np.testing.assert_array_equal(v, [False, True, False, True])
+    # the same occlusion rule decides which object points a view sees
+    X_obj = g.transform_points(g.invert(np.eye(4)), g.backproject(K, kpts, np.full(4, 2.0)))
+    uv, seen = g.points_visible(X_obj, T_10, K, d1)
+    np.testing.assert_allclose(uv, w, atol=1e-12)
+    np.testing.assert_array_equal(seen, valid)
+    _, seen = g.points_visible(X_obj, T_10, K, 0.7 * d1)
+    assert not seen.any()
+
+
+def test_sample_depth_lookup_modes():
+    depth = np.arange(12.0).reshape(3, 4) + 1.0
+    kpts = np.array([[1.6, 0.4], [1.5, 1.5], [2.5, 0.0], [-0.6, 0.0], [np.nan, 1.0], [3.4, 2.4]])
+    v, inside = g.sample_depth(depth, kpts, "round")
+    np.testing.assert_array_equal(inside, [True, True, True, False, False, True])
+    np.testing.assert_array_equal(v, [3.0, 11.0, 3.0, 0.0, 0.0, 12.0])  # half to even: 1.5 -> 2, 2.5 -> 2
+    v, _ = g.sample_depth(depth, kpts, "floor")
+    np.testing.assert_array_equal(v[:3], [2.0, 6.0, 3.0])
+    vj, _ = g.sample_depth(jnp.asarray(depth), jnp.asarray(kpts), "round")
+    np.testing.assert_array_equal(np.asarray(vj), [3.0, 11.0, 3.0, 0.0, 0.0, 12.0])
+    with pytest.raises(ValueError, match="lookup must be"):
+        g.sample_depth(depth, kpts, "nearest")

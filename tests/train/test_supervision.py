@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from onepose_jax.ops.geometry import warp_with_depth
 from onepose_jax.train.supervision import (
     DEFAULT,
     LOFTR_REFERENCE,
@@ -13,7 +14,6 @@ from onepose_jax.train.supervision import (
     coarse_grid,
     coarse_supervision,
     fine_supervision,
-    warp_points_with_depth,
 )
 from scipy.spatial.transform import Rotation
 
@@ -208,8 +208,14 @@ def test_warp_matches_numpy_formula():
     rng = np.random.default_rng(0)
     kpts = rng.uniform([0, 0], [W - 1, H - 1], (50, 2))
     T_10 = T1 @ np.linalg.inv(T0)
+    loftr = dict(z_eps=1e-4, lookup="floor")  # LoFTR's warp_kpts settings, as coarse_supervision passes them
     with jax.enable_x64(True):
-        w, valid = warp_points_with_depth(*(jnp.asarray(a) for a in (kpts, d0, d1, K, K, T_10)))
+        w, valid = warp_with_depth(*(jnp.asarray(a) for a in (kpts, d0, K, K, T_10, d1)), **loftr)
+    # the numpy path of the same function gives the same warp and mask
+    w_np, valid_np = warp_with_depth(kpts, d0, K, K, T_10, d1, **loftr)
+    assert isinstance(w_np, np.ndarray) and w_np.dtype == np.float64
+    np.testing.assert_allclose(w_np, np.asarray(w), rtol=1e-12)
+    np.testing.assert_array_equal(valid_np, np.asarray(valid))
     kl = np.round(kpts).astype(int)
     z0 = d0[kl[:, 1], kl[:, 0]]
     X1 = (np.concatenate([kpts, np.ones((50, 1))], 1) * z0[:, None]) @ np.linalg.inv(K).T @ T_10[
@@ -250,5 +256,5 @@ def test_bad_inputs_raise():
         coarse_supervision(d, d, K, K, np.eye(4), np.eye(3))
     with pytest.raises(ValueError, match="smaller than one coarse cell"):
         coarse_supervision(np.ones((4, 4)), d, K, K, np.eye(4), np.eye(4))
-    with pytest.raises(ValueError, match="depth0 must be a depth map"):
-        warp_points_with_depth(np.ones((3, 2)), np.ones((1, 4, 4)), d, K, K, np.eye(4))
+    with pytest.raises(ValueError, match="depth must be a depth map"):
+        warp_with_depth(np.ones((3, 2)), np.ones((1, 4, 4)), K, K, np.eye(4), d)
