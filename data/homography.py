@@ -1,11 +1,11 @@
-"""Homography training pairs for the 2D-2D LoFTR matcher, written as exactly equivalent planar scenes.
+"""Homography pairs (training and evaluation of 2D-2D matchers), written as exactly equivalent planar scenes.
 
 A pair is a square patch of a photograph and its warp by a random homography H. So that the depth-based GT of
-`train.supervision` applies unchanged, H becomes a planar scene: camera 0 (`K0` = focal S, centred) looks at
-the fronto-parallel plane z = `PLANE_DEPTH`, camera 1 has the same centre, rotation R and the upper
-triangular (possibly skewed) `K1` of the RQ factorisation `H K0 ~ K1 R`; then `K1 R K0^-1 = H` up to scale
-and `depth1` is that plane seen from camera 1 (`homography_to_planar`). Pairs use the format described in
-`train/loftr_data.py`, which re-exports these names.
+`train.supervision` and the depth warp of `ops.geometry` apply unchanged, H becomes a planar scene: camera 0
+(`K0` = focal S, centred) looks at the fronto-parallel plane z = `PLANE_DEPTH`, camera 1 has the same centre,
+rotation R and the upper triangular (possibly skewed) `K1` of the RQ factorisation `H K0 ~ K1 R`; then
+`K1 R K0^-1 = H` up to scale and `depth1` is that plane seen from camera 1 (`homography_to_planar`). Pairs are
+`data.pair.Pair` values.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from onepose_jax.data.pair import Pair
 
 PLANE_DEPTH = 1.0  # depth of the plane of homography pairs in camera 0 (any positive value: t = 0)
 #: skimage.data photographs for training homographies / held out for evaluation (licences: docs/match_quality.md)
@@ -131,8 +132,9 @@ def sample_homography(rng: np.random.Generator, size: int, config: HomographyCon
     return np.linalg.inv(H_1to0) / np.linalg.inv(H_1to0)[2, 2]
 
 
-def homography_pair(photo: np.ndarray, rng: np.random.Generator, size: int, config: HomographyConfig) -> dict:
-    """One homography pair (this module's format) from a grayscale photo [h, w] float in [0, 1].
+def homography_pair(photo: np.ndarray, rng: np.random.Generator, size: int, config: HomographyConfig,
+                    name: str = "") -> Pair:
+    """One homography pair from a grayscale photo [h, w] float in [0, 1], named `name`.
 
     Image 0 is a square patch of the photo resized to `size`; image 1 is the photo seen through H @ A0 (A0:
     photo -> image 0), so it shows photo content beyond image 0 where the quad leaves it (black beyond the
@@ -152,5 +154,4 @@ def homography_pair(photo: np.ndarray, rng: np.random.Generator, size: int, conf
         raise RuntimeError("could not draw a homography keeping the image corners in front; reduce perspective")
     image0 = warp_antialiased(photo, A0, size)
     image1 = warp_antialiased(photo, H @ A0, size)
-    return {"image0": image0, "image1": image1, **homography_to_planar(H, size), "H_0to1": H,
-            "is_homography": True}
+    return Pair(image0=image0, image1=image1, **homography_to_planar(H, size), H_0to1=H, name=name)

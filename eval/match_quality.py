@@ -1,12 +1,14 @@
 """Matching quality of 2D-2D matchers on pairs with exact geometry: precision, matches per pair, pose AUC.
 
 The protocol (docs/match_quality.md): a matcher `match(image0, image1) -> (kpts0 [M, 2], kpts1 [M, 2],
-conf [M])` (numpy, pixels (x, y), images [H, W] float32 grayscale in [0, 1]) runs on pairs in the format of
-`train/loftr_data.py`. (i) A match is correct when the true position of kpts0 in image 1 is within
+conf [M])` (numpy, pixels (x, y), images [H, W] float32 grayscale in [0, 1]) runs on `data.pair.Pair` values
+(`eval/view_pairs.py`). (i) A match is correct when the true position of kpts0 in image 1 is within
 `precision_px` (3 px) of kpts1: the true position is kpts0 warped by H (homography pairs) or back-projected
-with depth0 and projected into camera 1 (every other pair). A match whose kpts0 has no depth, lands behind
-camera 1, or is occluded in view 1 (depth1 there is nearer by more than `occlusion_rel`) has no true
-position and counts as wrong. Precision is per pair (0 for a pair without matches), then averaged over
+with depth0 and projected into camera 1 (every other pair), by the project's one depth warp
+(`ops.geometry.warp_with_depth`). A match whose kpts0 has no depth, lands behind camera 1 or outside image 1,
+or is not seen by view 1 under the one occlusion rule (depth1 there differs from the point's depth by
+`occlusion_rel` or more of it, or is 0; pairs without depth1 skip that test) has no true position and counts
+as wrong. Precision is per pair (0 for a pair without matches), then averaged over
 pairs, as LoFTR's `epidist_prec`. (ii) Relative pose as LoFTR `compute_pose_errors`: matches normalised by
 K, `cv2.findEssentialMat` RANSAC (threshold `ransac_px` / mean focal, prob 0.99999), `cv2.recoverPose` on
 every returned E keeping the one with most inliers; error = max(rotation angle, translation direction angle
@@ -25,13 +27,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from onepose_jax.train.loftr_data import (
-    EVAL_PHOTOS,
-    HomographyConfig,
-    LoftrPairs,
-    PairConfig,
-    relative_transform,
-)
+from onepose_jax.data.homography import EVAL_PHOTOS, HomographyConfig
+from onepose_jax.data.pair import Pair
+from onepose_jax.eval.view_pairs import PairConfig, ViewPairs
+from onepose_jax.ops.geometry import rotation_error_deg, warp_with_depth
 
 Matcher = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
@@ -59,7 +58,7 @@ DEFAULT = MatchQualityConfig()
 # ------------------------------------------------------------------------------------------------- errors
 
 
-def match_errors(pair: Mapping, kpts0: np.ndarray, kpts1: np.ndarray,
+def match_errors(pair: Pair, kpts0: np.ndarray, kpts1: np.ndarray,
                  config: MatchQualityConfig = DEFAULT) -> np.ndarray:
     """Reprojection error [M] (px) of each match of `pair`; inf where kpts0 has no true position in image 1."""
     kpts0 = np.asarray(kpts0, np.float64).reshape(-1, 2)
@@ -68,8 +67,8 @@ def match_errors(pair: Mapping, kpts0: np.ndarray, kpts1: np.ndarray,
         raise ValueError(f"kpts0 and kpts1 must both be [M, 2], got {kpts0.shape} and {kpts1.shape}")
     if len(kpts0) == 0:
         return np.zeros(0)
-    if bool(pair["is_homography"]):
-        q = np.concatenate([kpts0, np.ones_like(kpts0[:, :1])], 1) @ np.asarray(pair["H_0to1"], np.float64).T
+    if pair.is_homography:
+        q = np.concatenate([kpts0, np.ones_like(kpts0[:, :1])], 1) @ pair.H_0to1.T
         with np.errstate(divide="ignore", invalid="ignore"):
             true1 = q[:, :2] / q[:, 2:]
         valid = q[:, 2] > 0
@@ -80,34 +79,18 @@ def match_errors(pair: Mapping, kpts0: np.ndarray, kpts1: np.ndarray,
     return np.where(valid & np.isfinite(err), err, np.inf)
 
 
-def _lookup(depth: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Depth [N] at the rounded pixels pts [N, 2] (x, y); 0 outside the map or for non-finite points."""
-    h, w = depth.shape
-    p = np.rint(np.nan_to_num(pts, nan=-1.0, posinf=-1.0, neginf=-1.0)).astype(np.int64)
-    inside = (p[:, 0] >= 0) & (p[:, 0] < w) & (p[:, 1] >= 0) & (p[:, 1] < h)
-    return np.where(inside, depth[np.clip(p[:, 1], 0, h - 1), np.clip(p[:, 0], 0, w - 1)], 0.0).astype(np.float64)
-
-
-def true_positions(pair: Mapping, kpts0: np.ndarray, occlusion_rel: float | None = 0.2):
+def true_positions(pair: Pair, kpts0: np.ndarray, occlusion_rel: float | None = 0.2):
     """True positions in image 1 of pixels kpts0 [N, 2] of image 0 from depth0 and the poses of `pair`.
 
-    Returns (kpts1 [N, 2], valid [N]): valid = depth at the rounded kpts0, in front of camera 1 and, unless
-    `occlusion_rel` is None, not occluded: depth1 at the rounded true position is 0 (unknown) or not nearer
-    than `z1 / (1 + occlusion_rel)`. The projection is exact (no epsilon).
+    Returns (kpts1 [N, 2], valid [N]): the project's one depth warp (`ops.geometry.warp_with_depth`, exact
+    projection): depth at the rounded kpts0, in front of camera 1, strictly inside image 1 and, when the pair
+    has depth1 and `occlusion_rel` is not None, seen by view 1 under the one occlusion rule
+    (`ops.geometry.depth_consistent`: depth1 there within `occlusion_rel` of the point's depth).
     """
-    kpts0 = np.asarray(kpts0, np.float64).reshape(-1, 2)
-    d0 = _lookup(np.asarray(pair["depth0"]), kpts0)
-    rays = np.concatenate([kpts0, np.ones_like(kpts0[:, :1])], 1) @ np.linalg.inv(np.asarray(pair["K0"], float)).T
-    T = relative_transform(pair["T_cam1_obj"], pair["T_cam0_obj"])
-    X1 = (rays * np.where(d0 > 0, d0, np.nan)[:, None]) @ T[:3, :3].T + T[:3, 3]
-    uvw = X1 @ np.asarray(pair["K1"], np.float64).T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        kpts1 = uvw[:, :2] / uvw[:, 2:]
-        valid = (d0 > 0) & (X1[:, 2] > 0)
-        if occlusion_rel is not None:
-            d1 = _lookup(np.asarray(pair["depth1"]), kpts1)
-            valid &= ~((d1 > 0) & (X1[:, 2] > d1 * (1 + occlusion_rel)))
-    return kpts1, valid
+    if pair.depth0 is None:
+        raise ValueError(f"pair {pair.name!r} has no depth0: its matches cannot be verified")
+    return warp_with_depth(kpts0, pair.depth0, pair.K0, pair.K1, pair.T_cam1_cam0, pair.depth1,
+                           image_hw1=pair.image1.shape, rel_thr=occlusion_rel)
 
 
 # ------------------------------------------------------------------------------------------------- pose
@@ -148,8 +131,7 @@ def relative_pose_error(T_cam1_cam0: np.ndarray, R: np.ndarray, t: np.ndarray) -
     n = np.linalg.norm(t) * np.linalg.norm(t_gt)
     t_err = float(np.degrees(np.arccos(np.clip(np.dot(t, t_gt) / n, -1.0, 1.0))))
     t_err = min(t_err, 180.0 - t_err)
-    cos = (np.trace(np.asarray(R, np.float64).T @ T[:3, :3]) - 1) / 2
-    return t_err, float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    return t_err, float(rotation_error_deg(R, T[:3, :3]))
 
 
 def error_auc(errors: Sequence[float], thresholds: Sequence[float] = (5.0, 10.0, 20.0)) -> dict[str, float]:
@@ -244,22 +226,20 @@ def loftr_matcher(model, thr: float | None = None) -> Matcher:
 
 
 def heldout_pairs(capture_dirs: Sequence[str | Path], n: int, seed: int, min_deg: float = 10.0,
-                  max_deg: float = 40.0, size: int = 256, wide_prob: float = 0.0) -> list[dict]:
+                  max_deg: float = 40.0, size: int = 256, wide_prob: float = 0.0) -> list[Pair]:
     """`n` rendered pairs of held-out captures, `min_deg`-`max_deg` apart, object-centric crops (SfM-like)
-    at `size`, no augmentation; pair k is `LoftrPairs(...).pair(k)`, so the set is fixed by its arguments."""
-    cfg = PairConfig(size=size, min_deg=min_deg, max_deg=max_deg, wide_prob=wide_prob, homography_prob=0.0,
-                     augment=None)
-    src = LoftrPairs(capture_dirs, cfg, seed=seed)
+    at `size`, no augmentation; pair k is `ViewPairs(...).pair(k)`, so the set is fixed by its arguments."""
+    cfg = PairConfig(size=size, min_deg=min_deg, max_deg=max_deg, wide_prob=wide_prob, homography_prob=0.0)
+    src = ViewPairs(capture_dirs, cfg, seed=seed)
     return [src.pair(k) for k in range(n)]
 
 
 def homography_eval_pairs(n: int, seed: int, size: int = 256, photos: Sequence[str] = EVAL_PHOTOS,
-                          config: HomographyConfig | None = None) -> list[dict]:
+                          config: HomographyConfig | None = None) -> list[Pair]:
     """`n` homography pairs of held-out photographs (`EVAL_PHOTOS`, not used for training), no augmentation;
-    pair k is `LoftrPairs((), ...).pair(k)` with only homography pairs, so the set is fixed by its arguments."""
-    cfg = PairConfig(size=size, photos=tuple(photos), homography_prob=1.0, augment=None,
-                     homography=config or HomographyConfig())
-    src = LoftrPairs((), cfg, seed=seed)
+    pair k is `ViewPairs((), ...).pair(k)` with only homography pairs, so the set is fixed by its arguments."""
+    cfg = PairConfig(size=size, photos=tuple(photos), homography_prob=1.0, homography=config or HomographyConfig())
+    src = ViewPairs((), cfg, seed=seed)
     return [src.pair(k) for k in range(n)]
 
 
@@ -267,12 +247,13 @@ def homography_eval_pairs(n: int, seed: int, size: int = 256, photos: Sequence[s
 MOTORCYCLE = {"focal": 994.978, "cx": 311.193, "cy": 254.877, "doffs": 31.086, "baseline_m": 0.193001}
 
 
-def stereo_pairs() -> list[dict]:
+def stereo_pairs() -> list[Pair]:
     """The scikit-image rectified stereo pair with ground-truth disparity (`skimage.data.stereo_motorcycle`).
 
     Left pixel (x, y) matches right (x - disp, y) (checked photometrically in the tests; skimage's docstring
     example reads the other way). Written as depth + poses: depth0 = f B / (disp + doffs) (Middlebury), 0
-    where disp is not finite; K1 = K0 shifted by doffs in x; T_cam1_obj = translation (-B, 0, 0); no depth1.
+    where disp is not finite; K1 = K0 shifted by doffs in x; T_cam1_obj = translation (-B, 0, 0); no depth1
+    (so no occlusion test: the right view's disparity is not given).
     Images cropped at the bottom/right to multiples of 8 (no K change).
     """
     import skimage.data
@@ -289,14 +270,12 @@ def stereo_pairs() -> list[dict]:
     K1[0, 2] += c["doffs"]
     T1 = np.eye(4)
     T1[0, 3] = -c["baseline_m"]
-    return [{"image0": gray[0], "image1": gray[1], "depth0": depth0.astype(np.float32),
-             "depth1": np.zeros((h, w), np.float32), "K0": K0, "K1": K1, "T_cam0_obj": np.eye(4),
-             "T_cam1_obj": T1, "H_0to1": np.zeros((3, 3)), "is_homography": np.asarray(False),
-             "name": "middlebury2014:motorcycle"}]
+    return [Pair(image0=gray[0], image1=gray[1], depth0=depth0, K0=K0, K1=K1, T_cam0_obj=np.eye(4),
+                 T_cam1_obj=T1, name="middlebury2014:motorcycle")]
 
 
 def standard_pair_sets(capture_dirs: Sequence[str | Path], n_rendered: int = 100, n_homography: int = 30,
-                       seed: int = 0, size: int = 256, stereo: bool = True) -> dict[str, list[dict]]:
+                       seed: int = 0, size: int = 256, stereo: bool = True) -> dict[str, list[Pair]]:
     """The issue's pair sets: "rendered" (`heldout_pairs`, 10-40 degrees; skipped without captures),
     "homography" (`homography_eval_pairs` of held-out photos) and "stereo" (`stereo_pairs`)."""
     sets = {}
@@ -311,21 +290,21 @@ def standard_pair_sets(capture_dirs: Sequence[str | Path], n_rendered: int = 100
 # ------------------------------------------------------------------------------------------------ running
 
 
-def evaluate_pair(match: Matcher, pair: Mapping, config: MatchQualityConfig = DEFAULT) -> dict:
+def evaluate_pair(match: Matcher, pair: Pair, config: MatchQualityConfig = DEFAULT) -> dict:
     """One pair: matches, precision and (pairs with a GT translation) pose errors; a JSON-ready record."""
     t0 = time.perf_counter()
-    kpts0, kpts1, conf = match(np.asarray(pair["image0"]), np.asarray(pair["image1"]))
+    kpts0, kpts1, conf = match(pair.image0, pair.image1)
     seconds = time.perf_counter() - t0
     kpts0, kpts1 = np.asarray(kpts0, np.float64).reshape(-1, 2), np.asarray(kpts1, np.float64).reshape(-1, 2)
     err = match_errors(pair, kpts0, kpts1, config)
-    rec = {"name": str(pair.get("name", "")), "n_matches": int(len(err)),
+    rec = {"name": pair.name, "n_matches": int(len(err)),
            "n_correct": int(np.sum(err < config.precision_px)), "n_unverifiable": int(np.sum(~np.isfinite(err))),
            "n_correct_strict": int(np.sum(err < config.strict_px)), "seconds": seconds}
     rec["precision"] = rec["n_correct"] / rec["n_matches"] if rec["n_matches"] else 0.0
     rec["precision_strict"] = rec["n_correct_strict"] / rec["n_matches"] if rec["n_matches"] else 0.0
-    T10 = relative_transform(pair["T_cam1_obj"], pair["T_cam0_obj"])
-    if not bool(pair["is_homography"]) and np.linalg.norm(T10[:3, 3]) > 0:
-        est = estimate_relative_pose(kpts0, kpts1, pair["K0"], pair["K1"], config.ransac_px, config.ransac_conf,
+    T10 = pair.T_cam1_cam0
+    if not pair.is_homography and np.linalg.norm(T10[:3, 3]) > 0:
+        est = estimate_relative_pose(kpts0, kpts1, pair.K0, pair.K1, config.ransac_px, config.ransac_conf,
                                      config.seed)
         t_err, R_err = (np.inf, np.inf) if est is None else relative_pose_error(T10, est[0], est[1])
         rec.update(t_err_deg=t_err, R_err_deg=R_err, pose_err_deg=max(t_err, R_err),
@@ -364,7 +343,7 @@ def _jsonable(x):
     return x
 
 
-def evaluate_matchers(matchers: Mapping[str, Matcher], pair_sets: Mapping[str, Sequence[Mapping]],
+def evaluate_matchers(matchers: Mapping[str, Matcher], pair_sets: Mapping[str, Sequence[Pair]],
                       out_json: str | Path | None = None, config: MatchQualityConfig = DEFAULT) -> dict:
     """Every matcher on every pair set in one run: {"protocol", "results": {matcher: {set: figures}},
     "per_pair": {matcher: {set: [records]}}}; written atomically to `out_json` when given (inf/NaN -> null)."""
@@ -384,20 +363,20 @@ def evaluate_matchers(matchers: Mapping[str, Matcher], pair_sets: Mapping[str, S
 
 def write_report(report: Mapping, path: str | Path) -> None:
     """`report` as strict JSON (inf / NaN -> null, sorted keys), written atomically to `path`."""
-    from onepose_jax.data.atomic import atomic_write_bytes
+    from onepose_jax.ops.files import atomic_write_bytes
 
     text = json.dumps(_jsonable(report), indent=1, sort_keys=True, allow_nan=False)
     atomic_write_bytes(path, (text + "\n").encode())
 
 
-def draw_pair_matches(pair: Mapping, kpts0: np.ndarray, kpts1: np.ndarray,
+def draw_pair_matches(pair: Pair, kpts0: np.ndarray, kpts1: np.ndarray,
                       config: MatchQualityConfig = DEFAULT) -> np.ndarray:
     """RGB picture of a pair's matches (image1 to the right): green where the reprojection error is below
     `config.precision_px`, red otherwise (unverifiable matches are red), as `match_errors` decides."""
     from onepose_jax.eval.pictures import draw_matches_2d2d
 
     err = match_errors(pair, kpts0, kpts1, config)
-    img0, img1 = (_to_uint8(np.asarray(pair[k])) for k in ("image0", "image1"))
+    img0, img1 = _to_uint8(pair.image0), _to_uint8(pair.image1)
     return draw_matches_2d2d(img0, img1, kpts0, kpts1, correct=err < config.precision_px)
 
 

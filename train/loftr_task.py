@@ -1,5 +1,5 @@
 """Training task of the 2D-2D LoFTR matcher (SPEC 2.0): focal loss on the coarse confidence matrix plus the
-uncertainty-weighted fine loss at ground-truth coarse matches, on pairs of `train/loftr_data.py`.
+uncertainty-weighted fine loss at ground-truth coarse matches, on `data.pair.Pair` batches from `train/loftr_data.py`.
 
 Choices (docs/training.md, "Training LoFTR"):
 - Coarse: LoFTR's *sparse* focal loss (alpha 0.25, gamma 2, positives only; `LOFTR_SPARSE_FOCAL`), the variant
@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+from onepose_jax.data.pair import Pair
 from onepose_jax.ops.losses import LOFTR_DENSE_FOCAL, LOFTR_SPARSE_FOCAL, fine_l2_with_std_loss, focal_loss
 from onepose_jax.train.supervision import SFM_LOFTR, SupervisionConfig, coarse_supervision, fine_supervision
 
@@ -96,7 +97,7 @@ def _images(batch: dict) -> tuple[jax.Array, jax.Array]:
 
 
 def loftr_loss(model: nnx.Module, batch: dict, key: jax.Array, config: LoftrTaskConfig) -> tuple[jax.Array, dict]:
-    """LoFTR training loss of one micro-batch of pairs (keys of `train.loftr_data.PAIR_KEYS`, leading B).
+    """LoFTR training loss of one micro-batch of pairs (keys of `data.pair.BATCH_KEYS`, leading B).
 
     model: a `nets.loftr.LoFTR` (train mode: BatchNorm on the batch of 2B images). Returns (loss, terms):
     loss = coarse_weight * focal + fine_weight * l2_with_std; terms loss_c, loss_f, gt_per_pair (mean GT
@@ -138,18 +139,20 @@ def make_loftr_loss(config: LoftrTaskConfig):
 
 def make_loftr_data(config: LoftrTaskConfig):
     """The training DataSource: `train.loftr_data.LoftrPairs` over `config.captures` at `config.size`."""
+    from onepose_jax.eval.view_pairs import PairConfig
     from onepose_jax.train.augment import DEFAULT as DEFAULT_AUGMENT
-    from onepose_jax.train.loftr_data import LoftrPairs, PairConfig
+    from onepose_jax.train.loftr_data import LoftrPairs
 
     pairs = PairConfig(size=config.size, homography_prob=config.homography_prob if config.captures else 1.0,
-                       length=config.length, augment=DEFAULT_AUGMENT if config.augment else None)
-    return LoftrPairs(config.captures, pairs, seed=config.data_seed)
+                       length=config.length)
+    return LoftrPairs(config.captures, pairs, seed=config.data_seed,
+                      augment=DEFAULT_AUGMENT if config.augment else None)
 
 
 # ------------------------------------------------------------------------------------------- validation
 
 
-def validation_pairs(config: LoftrTaskConfig) -> dict[str, list[dict]]:
+def validation_pairs(config: LoftrTaskConfig) -> dict[str, list[Pair]]:
     """Held-out pair sets: "rendered" (val objects, 10-40 degrees, object-centric crops) when `val_captures`
     are given, and "homography" (held-out photographs), both fixed by `val_seed` (eval/match_quality)."""
     from onepose_jax.eval.match_quality import heldout_pairs, homography_eval_pairs
@@ -162,7 +165,7 @@ def validation_pairs(config: LoftrTaskConfig) -> dict[str, list[dict]]:
     return sets
 
 
-def make_loftr_validate(config: LoftrTaskConfig, pair_sets: dict[str, list[dict]] | None = None):
+def make_loftr_validate(config: LoftrTaskConfig, pair_sets: dict[str, list[Pair]] | None = None):
     """`validate(model, step) -> {metric: float}`: match quality (precision at 3 px, matches and correct
     matches per pair, pose AUC on rendered pairs) of each held-out set, keys `<set>_<figure>`."""
     from onepose_jax.eval.match_quality import evaluate_matchers, loftr_matcher

@@ -8,6 +8,7 @@ import cv2
 import jax
 import numpy as np
 import pytest
+from onepose_jax.data.pair import Pair
 from onepose_jax.eval.match_quality import (
     error_auc,
     evaluate_matchers,
@@ -21,7 +22,7 @@ from onepose_jax.eval.match_quality import (
     summarize,
     true_positions,
 )
-from onepose_jax.train.loftr_data import rotation_angle_deg
+from onepose_jax.ops.geometry import rotation_error_deg
 from onepose_jax.train.supervision import DEFAULT as SUPERVISION
 from onepose_jax.train.supervision import coarse_grid, coarse_supervision
 from scipy.spatial.transform import Rotation
@@ -37,20 +38,20 @@ _gt = jax.jit(functools.partial(coarse_supervision,
 
 
 def _supervision_oracle(pair):
-    """Matcher returning train.supervision's GT warps of the matched coarse grid points (an independent,
-    JAX implementation of the depth warp; same nearest-pixel depth lookup as the protocol)."""
-    sup = _gt(pair["depth0"], pair["depth1"], pair["K0"], pair["K1"], pair["T_cam0_obj"], pair["T_cam1_obj"])
+    """Matcher returning train.supervision's GT warps of the matched coarse grid points (the one depth warp run
+    in JAX, through the trainer's GT with its loop-back check; same nearest-pixel lookup as the protocol)."""
+    sup = _gt(pair.depth0, pair.depth1, pair.K0, pair.K1, pair.T_cam0_obj, pair.T_cam1_obj)
     m = np.asarray(sup.matched0)
-    grid = np.asarray(coarse_grid(pair["depth0"].shape, 8))
+    grid = np.asarray(coarse_grid(pair.depth0.shape, 8))
     return lambda a, b: (grid[m], np.asarray(sup.w_kpts0)[m], np.ones(int(m.sum())))
 
 
 def test_heldout_pairs_are_rendered_and_in_the_angle_range(rendered, cereal_capture):
     for p in rendered:
-        assert not p["is_homography"]
-        assert 10.0 <= rotation_angle_deg(p["T_cam0_obj"], p["T_cam1_obj"]) <= 40.0
+        assert isinstance(p, Pair) and not p.is_homography
+        assert 10.0 <= rotation_error_deg(p.T_cam0_obj[:3, :3], p.T_cam1_obj[:3, :3]) <= 40.0
     again = heldout_pairs([cereal_capture], 3, seed=0, size=64)
-    np.testing.assert_array_equal(again[2]["image1"], rendered[2]["image1"])
+    np.testing.assert_array_equal(again[2].image1, rendered[2].image1)
 
 
 def test_oracle_matcher_has_precision_one_and_random_matcher_is_low(rendered):
@@ -76,8 +77,7 @@ def test_oracle_matcher_has_precision_one_and_random_matcher_is_low(rendered):
 
 
 def test_unverifiable_matches_count_as_wrong(rendered):
-    p = dict(rendered[0])
-    p["depth0"] = np.zeros_like(p["depth0"])
+    p = dataclasses.replace(rendered[0], depth0=np.zeros_like(rendered[0].depth0))
     k0, k1, _ = _supervision_oracle(rendered[0])(None, None)
     err = match_errors(p, k0, k1)
     assert np.isinf(err).all() and evaluate_pair(lambda a, b: (k0, k1, np.ones(len(k0))), p)["precision"] == 0.0
@@ -94,20 +94,22 @@ def _exact_scene_pair(rng, size=128):
     T1[:3, :3] = R
     centre = np.array([0, 0, 2.0])
     T1[:3, 3] = centre - R @ centre + rng.uniform(-0.1, 0.1, 3)  # orbit around the surface, plus a shift
-    return {"image0": np.zeros((size, size), np.float32), "image1": np.zeros((size, size), np.float32),
-            "depth0": depth0, "depth1": np.zeros((size, size)), "K0": K, "K1": K, "T_cam0_obj": np.eye(4),
-            "T_cam1_obj": T1, "H_0to1": np.zeros((3, 3)), "is_homography": False}
+    return Pair(image0=np.zeros((size, size), np.float32), image1=np.zeros((size, size), np.float32),
+                depth0=depth0, K0=K, K1=K, T_cam0_obj=np.eye(4), T_cam1_obj=T1)  # no depth1: no occlusion test
 
 
 def _exact_matches(pair, rng, n=400):
-    """kpts0 at random integer pixels, kpts1 = their exact projections (written here, not the protocol's)."""
-    s = pair["depth0"].shape[0]
+    """kpts0 at random integer pixels, kpts1 = their exact projections (written here, not the protocol's), kept
+    where they land inside image 1, as a matcher's output does."""
+    s = pair.depth0.shape[0]
     k0 = rng.integers(0, s, (n, 2)).astype(np.float64)
-    X = np.c_[k0, np.ones(n)] @ np.linalg.inv(pair["K0"]).T * pair["depth0"][k0[:, 1].astype(int),
-                                                                            k0[:, 0].astype(int)][:, None]
-    T = pair["T_cam1_obj"]
-    x = (X @ T[:3, :3].T + T[:3, 3]) @ pair["K1"].T
-    return k0, x[:, :2] / x[:, 2:]
+    K0, K1 = pair.K0.astype(np.float64), pair.K1.astype(np.float64)
+    X = np.c_[k0, np.ones(n)] @ np.linalg.inv(K0).T * pair.depth0[k0[:, 1].astype(int), k0[:, 0].astype(int)][:, None]
+    T = pair.T_cam1_obj.astype(np.float64)
+    x = (X @ T[:3, :3].T + T[:3, 3]) @ K1.T
+    k1 = x[:, :2] / x[:, 2:]
+    inside = (k1 > 0).all(1) & (k1 < s - 1).all(1)
+    return k0[inside], k1[inside]
 
 
 def test_exact_matches_give_pose_auc_one_and_a_wrong_gt_does_not():
@@ -118,7 +120,7 @@ def test_exact_matches_give_pose_auc_one_and_a_wrong_gt_does_not():
         k0, k1 = _exact_matches(p, rng)
         matcher = lambda a, b, k0=k0, k1=k1: (k0, k1, np.ones(len(k0)))  # noqa: E731
         recs.append(evaluate_pair(matcher, p))
-        swapped = {**p, "T_cam0_obj": p["T_cam1_obj"], "T_cam1_obj": p["T_cam0_obj"]}
+        swapped = dataclasses.replace(p, T_cam0_obj=p.T_cam1_obj, T_cam1_obj=p.T_cam0_obj)
         recs_swapped.append(evaluate_pair(matcher, swapped))
     s = summarize(recs)
     assert s["precision"] == 1.0 and s["n_pose_pairs"] == 4
@@ -146,7 +148,7 @@ def test_sift_is_precise_on_real_photo_homographies():
 
 def test_stereo_pair_convention_and_sift_on_it():
     (p,) = stereo_pairs()
-    h, w = p["image0"].shape
+    h, w = p.image0.shape
     v, u = np.mgrid[8 : h - 8 : 4, 8 : w - 8 : 4]
     k0 = np.stack([u.ravel(), v.ravel()], 1).astype(np.float64)
     k1, valid = true_positions(p, k0)
@@ -154,9 +156,9 @@ def test_stereo_pair_convention_and_sift_on_it():
     np.testing.assert_allclose(k1[valid, 1], k0[valid, 1], atol=1e-6)  # rectified: same row
 
     def photometric(pts):
-        img1 = cv2.remap(p["image1"], pts[:, :1].astype(np.float32), pts[:, 1:].astype(np.float32),
+        img1 = cv2.remap(p.image1, pts[:, :1].astype(np.float32), pts[:, 1:].astype(np.float32),
                          cv2.INTER_LINEAR)[:, 0]
-        return np.abs(img1 - p["image0"][k0[valid, 1].astype(int), k0[valid, 0].astype(int)]).mean()
+        return np.abs(img1 - p.image0[k0[valid, 1].astype(int), k0[valid, 0].astype(int)]).mean()
 
     mirrored = k1[valid].copy()
     mirrored[:, 0] = 2 * k0[valid, 0] - k1[valid, 0]  # the other reading of the disparity's sign

@@ -57,7 +57,7 @@ def test_the_shipped_tiny_sfm_loftr_loads_and_matches():
     assert "loftr_sfm_tiny" in pretrained.SHIPPED, "nets/weights/loftr_sfm_tiny is not registered in SHIPPED"
     model, config = pretrained.load_loftr()
     assert config == LOFTR_SFM_TINY
-    from onepose_jax.train.loftr_data import photo_gray
+    from onepose_jax.data.homography import photo_gray
 
     img = jnp.asarray(photo_gray("camera")[100:228, 200:328])[None, :, :, None]  # a held-out photograph
     out = model(img, img)
