@@ -1,13 +1,12 @@
 """Training task of the OnePose++ 2D-3D matcher (SPEC 3): focal loss (alpha 0.5, gamma 2) on the [N, L]
 confidence matrix plus 0.25 x fine l2_with_std at GT matches, on samples built from rendered captures.
 
-A sample is one query view (an object-centric crop of any frame) and its object's point cloud. The point cloud
-stands in for the SfM model (wired for smoke runs; the full SfM-backed data is a later step): grid points of
-the reference views (frames of the object's first sequence) back-projected with the rendered depth, and, as
-the SfM's averaged features (SPEC 2.5), the LoFTR backbone maps sampled at each point's projection in every
-reference view that sees it (coarse nearest, fine bilinear, as `LoFTR.refine`), averaged over those views.
-Points the query sees (depth test) form its 2D-3D assignment (`observed` in `train.supervision_3d`).
-Point clouds are cut to `max_points` (a seeded subset) and padded with a `valid3d` mask.
+A sample is one query view (an object-centric crop of any frame) and its object's model (`sfm.ObjectModel`:
+points and averaged backbone features). The model is read from a saved folder (e.g. written by SfM) or built
+as the ground-truth model from the rendered depth (`sfm.gt_model`: grid points of the reference views
+back-projected, features averaged over the views that see each point, SPEC 2.5). Points the query sees (the
+one occlusion rule, `ops.geometry.points_visible`) form its 2D-3D assignment (`observed` in
+`train.supervision_3d`). Point clouds are padded to `max_points` with a `valid3d` mask.
 """
 
 from __future__ import annotations
@@ -20,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+from onepose_jax.ops.geometry import points_visible
 from onepose_jax.ops.losses import ONEPOSE_PLUS_FOCAL, fine_l2_with_std_loss, focal_loss
 from onepose_jax.train.loftr_task import sample_gt_matches
 from onepose_jax.train.supervision_3d import Supervision3DConfig, supervision_3d
@@ -27,15 +27,19 @@ from onepose_jax.train.supervision_3d import Supervision3DConfig, supervision_3d
 
 @dataclass(frozen=True)
 class MatcherTaskConfig:
-    """captures: rendered object folders; loftr: the LoFTR whose backbone gives the point features (a shipped
+    """captures: rendered object folders (the query views); models: saved object model folders, one per capture
+    (default: ground-truth models from the rendered depth, `sfm.gt_model`); loftr: the LoFTR whose backbone gives
+    the point features of ground-truth models (a shipped
     name of `nets.pretrained`, a saved model folder, or "random" for a seeded random `loftr_preset`, for
-    smoke tests); size: query / reference crop side; ref_every: every k-th frame of the first sequence is a
-    reference view; grid_stride: pixel spacing of the back-projected grid points; max_points: points per
-    object (cut or padded); num_fine: GT matches per query supervising the fine stage; fine_weight: 0.25
+    smoke tests); size: query / reference crop side; ref_every, grid_stride: the ground-truth model's reference
+    views (every k-th frame of the first sequence) and grid spacing; max_points: points per object (a
+    ground-truth model is cut to it, every model is padded to it); num_fine: GT matches per query supervising the fine stage; fine_weight: 0.25
     (SPEC 3); visibility_rel: relative depth margin of the visibility tests; init_backbone: start the
-    matcher's backbone from the LoFTR's (as OnePose++ does from LoFTR_wsize9); data_seed: point subsets."""
+    matcher's backbone from the LoFTR's (as OnePose++ does from LoFTR_wsize9); data_seed: point subsets of
+    ground-truth models."""
 
     captures: tuple[str, ...] = ()
+    models: tuple[str, ...] = ()
     loftr: str = "loftr_sfm_tiny"
     loftr_preset: str = "loftr_sfm_tiny"
     size: int = 256
@@ -101,7 +105,7 @@ def load_feature_loftr(name: str, preset: str = "loftr_sfm_tiny", seed: int = 0)
         from onepose_jax.nets import configs
         from onepose_jax.nets.loftr import LoFTR
 
-        return LoFTR(getattr(configs, preset.upper()), rngs=nnx.Rngs(seed))
+        return LoFTR(configs.preset(preset, configs.LoFTRConfig), rngs=nnx.Rngs(seed))
     if Path(name).is_dir():
         from onepose_jax.nets.checkpoint import load_model
 
@@ -118,87 +122,48 @@ def init_backbone_from(matcher: nnx.Module, loftr: nnx.Module) -> None:
     nnx.update(matcher.backbone, nnx.state(loftr.backbone, nnx.Any(nnx.Param, nnx.BatchStat)))
 
 
-@nnx.jit
-def _backbone(model, images):
-    return model.backbone(images, True)
-
-
 # -------------------------------------------------------------------------------------------------- data
 
 
-def _visible(X_obj, view, rel):
-    """Projections [N, 2] of object points X_obj [N, 3] into a view and whether it sees them (depth test)."""
-    T, K, depth = view["T_cam_obj"].astype(np.float64), view["K"].astype(np.float64), view["depth"]
-    Xc = X_obj @ T[:3, :3].T + T[:3, 3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = (Xc @ K.T)[:, :2] / Xc[:, 2:3]
-    h, w = depth.shape
-    px = np.rint(np.nan_to_num(uv, nan=-1.0, posinf=-1.0, neginf=-1.0)).astype(np.int64)
-    inside = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h) & (Xc[:, 2] > 0)
-    d = np.where(inside, depth[np.clip(px[:, 1], 0, h - 1), np.clip(px[:, 0], 0, w - 1)], 0.0)
-    return uv, inside & (d > 0) & (np.abs(d - Xc[:, 2]) < rel * d)
-
-
 class MatcherSamples:
-    """DataSource of 2D-3D training samples from rendered captures (see the module docstring).
+    """DataSource of 2D-3D training samples: query views of rendered captures and their objects' models.
 
-    capture_dirs: object folders with depth (data/synth); loftr: the feature LoFTR (eval mode is used).
-    Sample k is query frame k of the list of (sequence, frame) over every sequence of every object.
+    capture_dirs: object folders with depth (data/synth), the query views; loftr: the feature LoFTR (eval
+    mode) of ground-truth models. Each object's model is `config.models[o]` (a saved `sfm.ObjectModel`
+    folder, e.g. from SfM) or, without models, the ground-truth model built from its rendered depth
+    (`sfm.gt_model`). Sample k is query frame k of the list of (sequence, frame) over every sequence of
+    every object; its `observed` points are those the query view sees (`ops.geometry.points_visible`).
     """
 
     def __init__(self, capture_dirs, loftr: nnx.Module, config: MatcherTaskConfig = MatcherTaskConfig()) -> None:
         from onepose_jax.data.onepose import read_object
-        from onepose_jax.train.loftr_data import PairConfig, RenderedViews
+        from onepose_jax.data.views import RenderedViews
+        from onepose_jax.sfm.gt_model import GroundTruthModelConfig, ground_truth_model
+        from onepose_jax.sfm.object_model import ObjectModel
 
         if not capture_dirs:
             raise ValueError("MatcherSamples needs at least one rendered object folder (--task.captures)")
+        if config.models and len(config.models) != len(capture_dirs):
+            raise ValueError(f"--task.models names {len(config.models)} object models for {len(capture_dirs)} "
+                             "captures: give one per capture, in the same order")
         self.config = config
-        self._pair_cfg = PairConfig(size=config.size, augment=None)
-        self.objects = []  # (views, first sequence index, points, desc_c, desc_f)
+        self.objects = []  # (views, ObjectModel)
         self.queries = []  # (object, sequence, frame)
-        loftr.eval()
         for o, obj_dir in enumerate(capture_dirs):
             views = RenderedViews(read_object(obj_dir).sequence_dirs)
-            self.objects.append((views, *self._object_model(views, loftr, np.random.default_rng([config.data_seed, o]))))
+            if config.models:
+                model = ObjectModel.load(config.models[o])
+            else:
+                gt_cfg = GroundTruthModelConfig(ref_every=config.ref_every, size=config.size,
+                                                grid_stride=config.grid_stride, max_points=config.max_points,
+                                                visibility_rel=config.visibility_rel, seed=(config.data_seed, o))
+                model = ground_truth_model(views, loftr, gt_cfg)
+            if model.num_points > config.max_points:
+                raise ValueError(f"object model of {obj_dir} has {model.num_points} points, more than "
+                                 f"max_points={config.max_points}")
+            self.objects.append((views, model))
             for s, seq in enumerate(views.sequences):
                 self.queries += [(o, s, i) for i in range(len(seq))]
-
-    def _view(self, views, s, i):
-        return views.view(s, i, self.config.size, False, np.random.default_rng(0), self._pair_cfg)
-
-    def _object_model(self, views, loftr, rng):
-        cfg = self.config
-        refs = [self._view(views, 0, i) for i in range(0, len(views.sequences[0]), cfg.ref_every)]
-        g = np.arange(cfg.grid_stride // 2, cfg.size, cfg.grid_stride, dtype=np.float64)
-        grid = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
-        pts = []
-        for v in refs:
-            d = v["depth"][grid[:, 1].astype(int), grid[:, 0].astype(int)].astype(np.float64)
-            uv1 = np.concatenate([grid, np.ones_like(grid[:, :1])], 1)[d > 0] * d[d > 0, None]
-            Xc = uv1 @ np.linalg.inv(v["K"].astype(np.float64)).T
-            T = v["T_cam_obj"].astype(np.float64)
-            pts.append((Xc - T[:3, 3]) @ T[:3, :3])  # R^T (Xc - t): camera -> object
-        X = np.concatenate(pts)
-        if len(X) > cfg.max_points:
-            X = X[np.sort(rng.choice(len(X), cfg.max_points, replace=False))]
-        images = jnp.asarray(np.stack([v["image"] for v in refs]))[..., None]
-        coarse, fine = (np.asarray(a) for a in _backbone(loftr, images))
-        from onepose_jax.ops.sampling import sample_bilinear, sample_nearest
-
-        hw = (cfg.size, cfg.size)
-        sum_c = np.zeros((len(X), coarse.shape[-1]))
-        sum_f = np.zeros((len(X), fine.shape[-1]))
-        count = np.zeros(len(X))
-        for r, v in enumerate(refs):
-            uv, vis = _visible(X, v, cfg.visibility_rel)
-            uv = jnp.asarray(np.where(vis[:, None], uv, 0.0), jnp.float32)
-            sum_c += vis[:, None] * np.asarray(sample_nearest(jnp.asarray(coarse[r]), uv, hw))
-            sum_f += vis[:, None] * np.asarray(sample_bilinear(jnp.asarray(fine[r]), uv, hw))
-            count += vis
-        keep = count > 0
-        n = np.maximum(count[keep], 1)[:, None]
-        return (X[keep].astype(np.float32), (sum_c[keep] / n).astype(np.float32),
-                (sum_f[keep] / n).astype(np.float32))
 
     def __len__(self) -> int:
         return len(self.queries)
@@ -211,12 +176,13 @@ class MatcherSamples:
         out = []
         for k in np.asarray(indices):
             o, s, i = self.queries[int(k)]
-            views, X, dc, df = self.objects[o]
-            q = self._view(views, s, i)
-            _, observed = _visible(X.astype(np.float64), q, self.config.visibility_rel)
-            pad = pad_points(X, dc, df, self.config.max_points)
+            views, model = self.objects[o]
+            q = views.view(s, i, self.config.size)
+            _, observed = points_visible(model.points, q["T_cam_obj"], q["K"], q["depth"],
+                                         rel_thr=self.config.visibility_rel)
+            pad = pad_points(model.points, model.desc_coarse, model.desc_fine, self.config.max_points)
             obs = np.zeros(self.config.max_points, bool)
-            obs[: len(X)] = observed
+            obs[: model.num_points] = observed
             out.append({"image": q["image"].astype(np.float32), "keypoints3d": pad.keypoints3d,
                         "desc3d_coarse": pad.desc3d_coarse, "desc3d_fine": pad.desc3d_fine, "valid3d": pad.valid,
                         "observed": obs, "K": q["K"].astype(np.float32),

@@ -1,0 +1,59 @@
+"""Point features of an object model: backbone maps of the reference images, sampled at every observation of
+a point and averaged over its track (SPEC 2.5: coarse features at the nearest 1/8 cell, fine features
+bilinear on the 1/2 map, as the reference's `LoFTR.refine` samples them, quirk 10.8)."""
+
+from __future__ import annotations
+
+import functools
+
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+from jaxtyping import Float, Int
+from onepose_jax.ops.sampling import sample_bilinear, sample_nearest
+
+
+@functools.cache
+def _jitted_backbone():
+    @nnx.jit
+    def run(model, images):
+        return model.backbone(images, True)
+
+    return run
+
+
+def backbone_maps(loftr: nnx.Module, images: Float[np.ndarray, "R H W"]) -> tuple[np.ndarray, np.ndarray]:
+    """Coarse `[R, H/8, W/8, Cc]` and fine `[R, H/2, W/2, Cf]` maps of grayscale images `[R, H, W]` in [0, 1]
+    from the backbone of a `nets.loftr.LoFTR` (or any model with a LoFTR-style `backbone`), in eval mode."""
+    loftr.eval()
+    coarse, fine = _jitted_backbone()(loftr, jnp.asarray(np.asarray(images, np.float32))[..., None])
+    return np.asarray(coarse), np.asarray(fine)
+
+
+def average_features(
+    coarse: Float[np.ndarray, "R hc wc Cc"],
+    fine: Float[np.ndarray, "R hf wf Cf"],
+    obs_point: Int[np.ndarray, " M"],
+    obs_frame: Int[np.ndarray, " M"],
+    obs_xy: Float[np.ndarray, "M 2"],
+    num_points: int,
+    image_hw: tuple[int, int],
+) -> tuple[Float[np.ndarray, "N Cc"], Float[np.ndarray, "N Cf"], Int[np.ndarray, " N"]]:
+    """Mean coarse and fine feature of each of `num_points` points over its observations.
+
+    Observation m is point `obs_point[m]` seen at pixel `obs_xy[m]` (x, y) of reference image `obs_frame[m]`,
+    whose maps are `coarse[r]`, `fine[r]` of an image of size `image_hw`. Returns `(desc_coarse [N, Cc],
+    desc_fine [N, Cf], count [N])`; points without observations get zeros and count 0.
+    """
+    obs_point, obs_frame = np.asarray(obs_point, np.int64), np.asarray(obs_frame, np.int64)
+    obs_xy = np.asarray(obs_xy, np.float32)
+    sum_c = np.zeros((num_points, coarse.shape[-1]), np.float64)
+    sum_f = np.zeros((num_points, fine.shape[-1]), np.float64)
+    count = np.bincount(obs_point, minlength=num_points)
+    for r in np.unique(obs_frame):
+        rows = obs_frame == r
+        xy = jnp.asarray(obs_xy[rows])
+        np.add.at(sum_c, obs_point[rows], np.asarray(sample_nearest(jnp.asarray(coarse[r]), xy, image_hw)))
+        np.add.at(sum_f, obs_point[rows], np.asarray(sample_bilinear(jnp.asarray(fine[r]), xy, image_hw)))
+    n = np.maximum(count, 1)[:, None]
+    return (sum_c / n).astype(np.float32), (sum_f / n).astype(np.float32), count
