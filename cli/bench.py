@@ -7,94 +7,89 @@ optionally writes everything as JSON (atomically).
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shlex
-import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
+
+from onepose_jax.cli._args import UsageError, parse
+from tyro.conf import Positional
 
 COMMAND = "bench"
 HELP = "benchmark our jitted networks against the torch reference (speed, FLOP/s, output agreement)"
 
 
-def _max_matches(text: str):
-    if text in ("auto", "default"):
-        return None if text == "default" else "auto"
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--max-matches must be auto, default or a positive int, got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"--max-matches must be positive, got {value}")
-    return value
+@dataclass(frozen=True)
+class BenchArgs:
+    """Side-by-side speed benchmark of our jitted networks and the torch reference (same weights, inputs and
+    threads, interleaved runs; docs/benchmarks.md)."""
+
+    what: Positional[Literal["nets"]]
+    """what to benchmark: nets = the matcher and LoFTR networks"""
+    reference_repo: Path | None = None
+    """checkout of zju3dv/OnePose_Plus_Plus (model code) for the matcher's reference"""
+    threads: int | None = None
+    """CPU threads for both sides (None: every CPU this process may use)"""
+    repeats: int = 5
+    """timed runs per side (median reported)"""
+    warmup: int = 1
+    """untimed runs per side before timing"""
+    points: tuple[int, ...] = (2000, 15000)
+    """3D point counts of the matcher"""
+    thresholds: tuple[str, ...] = ("config", "0")
+    """coarse thresholds: 'config' (matcher 0.1, LoFTR 0.2) and/or numbers (0: every mutual nearest neighbour)"""
+    dtype: Literal["float32", "bfloat16"] = "float32"
+    """our compute dtype of convs and linear layers (norms and softmax stay float32)"""
+    precision: Literal["default", "high", "highest"] = "default"
+    """jax default matmul precision of our side (parity tests use highest)"""
+    max_matches: Literal["auto", "default"] | int = "auto"
+    """our match slots K: auto (bucket of the reference's match count), default (config's min(L, S)) or K"""
+    models: tuple[Literal["matcher", "loftr"], ...] = ("matcher", "loftr")
+    """which networks"""
+    no_stages: bool = False
+    """skip the per-stage timings"""
+    json: Path | None = None
+    """write the results here as JSON"""
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="onepose bench",
-        description="Side-by-side speed benchmark of our jitted networks and the torch reference (same weights, "
-                    "inputs and threads, interleaved runs).")
-    p.add_argument("what", choices=("nets",), help="what to benchmark: nets = the matcher and LoFTR networks")
-    p.add_argument("--reference-repo", type=Path, default=None,
-                   help="checkout of zju3dv/OnePose_Plus_Plus (model code) for the matcher's reference")
-    p.add_argument("--threads", type=int, default=None,
-                   help="CPU threads for both sides (default: every CPU this process may use)")
-    p.add_argument("--repeats", type=int, default=5, help="timed runs per side (median reported)")
-    p.add_argument("--warmup", type=int, default=1, help="untimed runs per side before timing")
-    p.add_argument("--points", type=int, nargs="+", default=[2000, 15000], help="3D point counts of the matcher")
-    p.add_argument("--thresholds", nargs="+", default=["config", "0"],
-                   help="coarse thresholds: 'config' (0.1 matcher, 0.2 LoFTR) and/or numbers (0 exercises the fine "
-                        "stage: every mutual nearest neighbour matches)")
-    p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32",
-                   help="our compute dtype of convs and linear layers (norms and softmax stay float32)")
-    p.add_argument("--precision", choices=("default", "high", "highest"), default="default",
-                   help="jax default matmul precision of our side (parity tests use highest)")
-    p.add_argument("--max-matches", type=_max_matches, default="auto",
-                   help="our static match slots K: auto = bucket of the reference's match count (equal work), "
-                        "default = the config's min(L, S), or a number")
-    p.add_argument("--models", nargs="+", choices=("matcher", "loftr"), default=["matcher", "loftr"])
-    p.add_argument("--no-stages", action="store_true", help="skip the per-stage timings")
-    p.add_argument("--json", type=Path, default=None, help="write the results here as JSON")
-    return p
+def parse_args(argv: list[str]) -> BenchArgs:
+    return parse(BenchArgs, argv, prog="onepose bench")
 
 
 def _write_json(path: Path, payload: dict) -> None:
-    from onepose_jax.data.atomic import atomic_write_bytes
+    from onepose_jax.ops.files import atomic_write_bytes
 
     atomic_write_bytes(path, json.dumps(payload, indent=1, default=float).encode())
 
 
 def run(argv: list[str]) -> int:
-    args = _parser().parse_args(argv)
-    if args.reference_repo is not None and not (args.reference_repo / "src" / "models" / "OnePosePlus").is_dir():
-        print(f"onepose bench: error: {args.reference_repo} is not a OnePose_Plus_Plus checkout "
-              "(src/models/OnePosePlus is missing)", file=sys.stderr)
-        return 1
+    args = parse_args(argv)
+    if isinstance(args.max_matches, int) and args.max_matches <= 0:
+        raise UsageError(f"--max-matches must be auto, default or a positive number, got {args.max_matches}")
+    if not args.models or not args.points or not args.thresholds:
+        raise UsageError("--models, --points and --thresholds need at least one value each")
     if "matcher" in args.models and args.reference_repo is None:
-        print("onepose bench: error: the matcher benchmark needs --reference-repo (or pass --models loftr)",
-              file=sys.stderr)
-        return 1
+        raise UsageError("the matcher benchmark needs --reference-repo (or pass --models loftr)")
+    if args.reference_repo is not None and not (args.reference_repo / "src" / "models" / "OnePosePlus").is_dir():
+        raise NotADirectoryError(f"{args.reference_repo} is not a OnePose_Plus_Plus checkout "
+                                 "(src/models/OnePosePlus is missing)")
     try:
         import kornia  # noqa: F401
         import torch  # noqa: F401
     except ImportError as err:
-        print(f"onepose bench: error: the torch reference needs the parity extra (torch, kornia): {err}",
-              file=sys.stderr)
-        return 1
+        # an installation to fix, not a bug: a ValueError of ours is reported in one line (exit status 1)
+        raise ValueError(f"the torch reference needs the parity extra (pip install -e '.[parity]'): {err}") from None
     from onepose_jax.eval.bench import pin_threads
 
-    try:
-        threads = pin_threads(args.threads)  # before jax starts its CPU backend
-        from onepose_jax.eval.bench import BenchSettings, markdown_table, run_benchmarks
+    threads = pin_threads(args.threads)  # before jax starts its CPU backend
+    from onepose_jax.eval.bench import BenchSettings, markdown_table, run_benchmarks
 
-        settings = BenchSettings(repeats=args.repeats, warmup=args.warmup, points=tuple(args.points),
-                                 thresholds=tuple(args.thresholds), dtype=args.dtype, precision=args.precision,
-                                 max_matches=args.max_matches, models=tuple(args.models),
-                                 stages=not args.no_stages)
-    except ValueError as err:
-        print(f"onepose bench: error: {err}", file=sys.stderr)
-        return 1
+    settings = BenchSettings(repeats=args.repeats, warmup=args.warmup, points=args.points,
+                             thresholds=args.thresholds, dtype=args.dtype, precision=args.precision,
+                             max_matches=None if args.max_matches == "default" else args.max_matches,
+                             models=args.models, stages=not args.no_stages)
     print(f"[bench] CPUs {threads['cpus']}, torch threads {threads.get('torch_threads')}, "
           f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}", flush=True)
     out = run_benchmarks(settings, args.reference_repo, log=lambda s: print(s, flush=True))

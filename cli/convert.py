@@ -6,42 +6,51 @@ naming rule with exact key and shape checks, and writes the arrays plus the conf
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import shlex
-import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
+
+from onepose_jax.cli._args import UsageError, parse
+from onepose_jax.nets.configs import PresetName
 
 COMMAND = "convert"
 HELP = "convert a reference PyTorch checkpoint (LoFTR, SfM LoFTR, OnePose++ matcher) to our weights"
 
-_KINDS = ("auto", "loftr_outdoor", "loftr_sfm", "matcher")
+
+@dataclass(frozen=True)
+class ConvertArgs:
+    """Convert a reference PyTorch checkpoint (.ckpt / .pth, read without torch) to an onepose checkpoint
+    directory (orbax arrays + config JSON), with exact key and shape checks.
+
+    Kinds: loftr_outdoor = official LoFTR outdoor (preset loftr_outdoor), loftr_sfm = OnePose++'s SfM LoFTR,
+    LoFTR_wsize9.ckpt (loftr_sfm), matcher = OnePose++ 2D-3D matcher (matcher). 'auto' tells them apart by
+    their keys; it cannot see LoFTR's positional-encoding fix (no parameters), so a buggy-PE outdoor checkpoint
+    needs --temp-bug-fix false.
+    """
+
+    input: Path
+    """torch checkpoint (.ckpt Lightning or .pth state_dict)"""
+    output: Path
+    """directory to write (must not exist, see --overwrite)"""
+    model: Literal["auto", "loftr_outdoor", "loftr_sfm", "matcher"] = "auto"
+    """model kind (auto: detect from the keys)"""
+    preset: PresetName | None = None
+    """config preset (nets.configs.PRESETS) instead of the kind's reference size"""
+    reference_config: Path | None = None
+    """JSON of the reference's config for other sizes: LoFTR's lower-case cfg.LOFTR, the matcher's OnePosePlus"""
+    strip_prefix: str = "matcher."
+    """key prefix to remove (the Lightning attribute; '' for none)"""
+    temp_bug_fix: Literal["preset", "true", "false"] = "preset"
+    """positional-encoding variant (SPEC 1.4): the preset's, fixed (true) or buggy (false)"""
+    overwrite: bool = False
+    """replace --output if it exists"""
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="onepose convert",
-        description="Convert a reference PyTorch checkpoint (.ckpt / .pth, read without torch) to an onepose "
-                    "checkpoint directory (orbax arrays + config JSON), with exact key and shape checks.",
-        epilog="Kinds: loftr_outdoor = official LoFTR outdoor (preset LOFTR_OUTDOOR), loftr_sfm = OnePose++'s "
-               "SfM LoFTR, LoFTR_wsize9.ckpt (LOFTR_SFM), matcher = OnePose++ 2D-3D matcher (MATCHER). "
-               "'auto' tells them apart by their keys; it cannot see LoFTR's positional-encoding fix (no "
-               "parameters), so a buggy-PE outdoor checkpoint needs --preset.")
-    p.add_argument("--input", required=True, type=Path, help="torch checkpoint (.ckpt Lightning or .pth state_dict)")
-    p.add_argument("--output", required=True, type=Path, help="directory to write (must not exist, see --overwrite)")
-    p.add_argument("--model", default="auto", choices=_KINDS, help="model kind (default: detect from the keys)")
-    p.add_argument("--preset", default=None,
-                   help="config preset in onepose_jax.nets.configs to use instead of the kind's reference size")
-    p.add_argument("--reference-config", default=None, type=Path,
-                   help="JSON of the reference's own config for a non-default size: LoFTR's lower-case "
-                        "cfg.LOFTR dict (loftr kinds) or the matcher's model.OnePosePlus block (matcher)")
-    p.add_argument("--strip-prefix", default="matcher.",
-                   help="key prefix to remove (the Lightning attribute; default 'matcher.'; '' for none)")
-    p.add_argument("--temp-bug-fix", default="preset", choices=("preset", "true", "false"),
-                   help="positional-encoding variant (SPEC 1.4): the preset's, fixed (true) or buggy (false)")
-    p.add_argument("--overwrite", action="store_true", help="replace --output if it exists")
-    return p
+def parse_args(argv: list[str]) -> ConvertArgs:
+    return parse(ConvertArgs, argv, prog="onepose convert")
 
 
 def _sha256(path: Path) -> str:
@@ -60,7 +69,7 @@ def _config_for(kind: str, preset: str | None, reference_config: Path | None):
 
     cls, config = model_class_and_preset(kind)
     if preset is not None and reference_config is not None:
-        raise ValueError("give --preset or --reference-config, not both")
+        raise UsageError("give --preset or --reference-config, not both")
     if reference_config is not None:
         try:
             ref = json.loads(reference_config.read_text())
@@ -73,17 +82,15 @@ def _config_for(kind: str, preset: str | None, reference_config: Path | None):
             raise ValueError(f"{reference_config}: not a reference {kind} config (missing or bad {err})") from err
     if preset is None:
         return cls, config, None
-    chosen = getattr(configs, preset, None)
-    if chosen is None or not preset.isupper():
-        names = sorted(n for n, v in vars(configs).items() if n.isupper() and isinstance(v, type(config)))
-        raise ValueError(f"unknown preset {preset!r}; presets for {kind}: {names}")
-    if type(chosen) is not type(config):
-        raise ValueError(f"preset {preset} is a {type(chosen).__name__}, but {kind} needs a {type(config).__name__}")
-    return cls, chosen, preset
+    try:
+        return cls, configs.preset(preset, type(config)), preset
+    except ValueError as err:
+        raise UsageError(f"--preset {preset} does not fit a {kind} checkpoint: {err}") from None
 
 
-def convert(args: argparse.Namespace) -> str:
-    """Run the conversion; returns the summary text (raises the library's errors on bad input)."""
+def convert(args: ConvertArgs, argv: list[str] | tuple[str, ...] = ()) -> str:
+    """Run the conversion; returns the summary text (raises the library's errors on bad input). `argv` is
+    recorded in the metadata as the command."""
     from flax import nnx
     from onepose_jax.nets.checkpoint import save_model
     from onepose_jax.nets.convert import MODEL_KINDS, abstract_model, convert_state_dict, detect_model_kind
@@ -109,7 +116,7 @@ def convert(args: argparse.Namespace) -> str:
         "reference": MODEL_KINDS[kind][3], "n_tensors": report.n_tensors, "n_values": report.n_values,
         "n_params": report.n_params,
         "dropped_keys": list(report.dropped),
-        "command": shlex.join(["onepose", "convert", *getattr(args, "argv", [])]),
+        "command": shlex.join(["onepose", "convert", *argv]),
     }
     for key in ("epoch", "global_step"):
         if isinstance(ckpt.extras.get(key), int):
@@ -128,15 +135,6 @@ def convert(args: argparse.Namespace) -> str:
 
 
 def run(argv: list[str]) -> int:
-    args = _parser().parse_args(argv)
-    args.argv = list(argv)
-    from onepose_jax.nets.checkpoint import CheckpointError
-    from onepose_jax.nets.torch_reader import TorchCheckpointError
-
-    try:
-        print(convert(args))
-    except (TorchCheckpointError, CheckpointError, FileExistsError, ValueError) as err:
-        # ConversionError (a ValueError) lists every missing / unexpected / mis-shaped key.
-        print(f"onepose convert: error: {err}", file=sys.stderr)
-        return 1
+    # errors (ConversionError lists every missing / unexpected / mis-shaped key) are reported by cli.main
+    print(convert(parse_args(argv), argv))
     return 0

@@ -3,32 +3,43 @@
 Renders one bundled validation object (never seen in training) with exact ground truth, matches held-out view
 pairs 10-40 degrees apart with our shipped LoFTR weights and with OpenCV SIFT in the same run, and writes a
 picture of the matches (green = reprojection error under 3 px from the ground-truth depth, red = wrong) plus
-the figures as JSON. Later stages (SfM, 2D-3D pose estimation) extend this command.
+the figures as JSON. It is `onepose evaluate`'s pipeline (`eval.match_eval`) on one object with fewer pairs
+and rendered pairs only. Later stages (SfM, 2D-3D pose estimation) extend this command.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import time
+from dataclasses import dataclass
 from pathlib import Path
+
+from onepose_jax.cli._args import UsageError, check_weights, parse
 
 COMMAND = "demo"
 HELP = "render a bundled object, match view pairs with the shipped LoFTR and SIFT, write pictures + figures"
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="onepose demo", description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default: out/demo)")
-    p.add_argument("--object", default="book",
-                   help="bundled validation object to render (default: book; others: domino, stone, whitemug, vase)")
-    p.add_argument("--pairs", type=int, default=8, help="number of held-out view pairs (default: 8)")
-    p.add_argument("--size", type=int, default=256, help="square image side for matching, multiple of 8")
-    p.add_argument("--weights", type=Path, default=None,
-                   help="a LoFTR checkpoint folder written by `onepose convert`/`onepose train` "
-                        "(default: the shipped loftr_sfm_tiny weights)")
-    p.add_argument("--seed", type=int, default=0)
-    return p
+@dataclass(frozen=True)
+class DemoArgs:
+    """Render a bundled validation object, match held-out view pairs with the shipped LoFTR and with SIFT,
+    write <out>/matches_loftr.png, <out>/matches_sift.png and <out>/summary.json."""
+
+    out: Path = Path("out/demo")
+    """output folder"""
+    object: str = "book"
+    """bundled validation object to render (others: domino, stone, whitemug, vase)"""
+    pairs: int = 8
+    """number of held-out view pairs"""
+    size: int = 256
+    """square image side for matching, a positive multiple of 8"""
+    weights: Path | None = None
+    """LoFTR checkpoint folder (`onepose convert`, `onepose train export`; None: the shipped loftr_sfm_tiny)"""
+    seed: int = 0
+    """pair-set seed"""
+
+
+def parse_args(argv: list[str]) -> DemoArgs:
+    return parse(DemoArgs, argv, prog="onepose demo")
 
 
 def _pick_object(name: str):
@@ -40,47 +51,33 @@ def _pick_object(name: str):
         if obj.spec.name == name:
             return bundled, obj
     names = ", ".join(o.spec.name for o in bundled.split("val"))
-    raise SystemExit(f"onepose demo: {name!r} is not a bundled validation object (choose from: {names})")
+    raise UsageError(f"--object {name!r} is not a bundled validation object (choose from: {names})")
 
 
 def run(argv: list[str]) -> int:
-    args = _parser().parse_args(argv)
-    if args.size % 8:
-        raise SystemExit(f"onepose demo: --size must be a multiple of 8, got {args.size}")
-    import numpy as np
-    from onepose_jax.eval import match_quality as mq
-    from onepose_jax.eval.pictures import write_png
-    from onepose_jax.nets.checkpoint import load_model
-    from onepose_jax.nets.pretrained import load_loftr
-
+    args = parse_args(argv)
+    if args.size % 8 or args.size <= 0:
+        raise UsageError(f"--size must be a positive multiple of 8, got {args.size}")
+    if args.pairs < 1:
+        raise UsageError(f"--pairs must be >= 1, got {args.pairs}")
+    check_weights(args.weights)
     bundled, obj = _pick_object(args.object)
+    from onepose_jax.eval import match_eval as me
+
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    obj_dir = out / "capture" / obj.dir_name
-    bundled.render(obj, obj_dir)
-    t_render = time.perf_counter() - t0
-    print(f"rendered {obj.dir_name} ({obj.split} object) into {obj_dir} in {t_render:.1f} s")
+    [(obj_dir, t_render)] = me.render_objects(bundled, [obj], out / "capture", reuse=False)
+    model, config = me.load_loftr_model(args.weights)
+    matchers = me.make_matchers(model)
+    sets = me.pair_sets([obj_dir], rendered=args.pairs, homography=0, stereo=False, seed=args.seed, size=args.size)
+    result = me.run_match_eval([obj_dir], matchers, sets, pictures=lambda m, _obj: out / f"matches_{m}.png")
 
-    model, config = load_model(args.weights) if args.weights else load_loftr()
-    pairs = mq.heldout_pairs([obj_dir], args.pairs, args.seed, size=args.size)
-    matchers = {"loftr": mq.loftr_matcher(model), "sift": mq.sift_matcher()}
-    figures, first = {}, {}
-    for name, match in matchers.items():
-        records = [mq.evaluate_pair(match, pair) for pair in pairs]
-        figures[name] = mq.summarize(records)
-        first[name] = match(np.asarray(pairs[0]["image0"]), np.asarray(pairs[0]["image1"]))
-    for name, (k0, k1, _) in first.items():
-        write_png(out / f"matches_{name}.png", mq.draw_pair_matches(pairs[0], k0, k1))
-
+    figures = {name: per_set["rendered"] for name, per_set in result.report["results"].items()}
     summary = {"object": obj.dir_name, "split": obj.split, "pairs": args.pairs, "size": args.size,
                "loftr_config": type(config).__name__, "render_seconds": t_render, "figures": figures}
     tmp = out / "summary.json.tmp"
     tmp.write_text(json.dumps(summary, indent=1, default=float))
     tmp.replace(out / "summary.json")
-    print(f"\n{'matcher':<8} {'precision@3px':>14} {'matches/pair':>13} {'AUC@5':>7} {'AUC@10':>7} {'AUC@20':>7}")
-    for name, f in figures.items():
-        aucs = " ".join(f"{f.get(k, float('nan')):>7.3f}" for k in ("auc@5", "auc@10", "auc@20"))
-        print(f"{name:<8} {f['precision']:>14.3f} {f['matches_per_pair']:>13.1f} {aucs}")
-    print(f"\nwrote {out / 'matches_loftr.png'}, {out / 'matches_sift.png'} and {out / 'summary.json'}")
+    print(f"\n{result.summary('rendered')}")
+    print(f"\nwrote {', '.join(str(p) for p in result.pictures)} and {out / 'summary.json'}")
     return 0

@@ -2,49 +2,64 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Annotated, Literal
+
+from onepose_jax.cli._args import UsageError, parse
+from tyro.conf import arg
 
 COMMAND = "render"
 HELP = "render synthetic captures (reference + test sequence per object) with exact poses, depth and masks"
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="onepose render", description=__doc__)
-    p.add_argument("--out", required=True, type=Path, help="output folder (one OnePose object folder per object)")
-    p.add_argument("--set", default="default", help="bundled object set (data/bundled/<set>.json)")
-    p.add_argument("--objects", default=None,
-                   help="comma-separated object names of the set (default: all); 'train' or 'val' pick a split")
-    p.add_argument("--frames", type=int, default=None, help="frames per sequence (default: the preset's)")
-    p.add_argument("--test-frames", type=int, default=None,
-                   help="frames of each test sequence (default: the preset's; the preset's default is --frames)")
-    p.add_argument("--jobs", "-j", type=int, default=None,
-                   help="worker processes, one object at a time each (default: one per CPU, fewer for "
-                        "small sets: starting one costs about 1.5 CPU-s); the files do not depend on it")
-    p.add_argument("--crop-depth", action="store_true",
-                   help="also write depth_crop/ and mask_crop/ (depth and mask at the crops, K_crop)")
-    p.add_argument("--seed", type=int, default=None, help="seed (default: the set's); same seed, same files")
-    p.add_argument("--preset", default=None, help="capture preset: default, small or tiny (default: the set's)")
-    p.add_argument("--supersample", type=int, default=None, help="colour anti-aliasing factor (default: preset)")
-    p.add_argument("--crop-style", choices=("reference", "render"), default=None,
-                   help="reference: black outside the box as the reference crop; render: scene content")
-    p.add_argument("--no-degrade", action="store_true", help="no noise, blur or exposure changes")
-    p.add_argument("--no-occluder", action="store_true", help="no occluding post in the test sequences")
-    return p
+@dataclass(frozen=True)
+class RenderArgs:
+    """Render a set of objects into OnePose-layout captures with exact ground truth (docs/rendering.md).
+
+    Unset options take the capture preset's value (`data.synth.PRESETS`); same arguments and seed, same files.
+    """
+
+    out: Path
+    """output folder (one OnePose object folder per object)"""
+    set: str = "default"
+    """bundled object set (data/bundled/<set>.json)"""
+    objects: str | None = None
+    """comma-separated object names of the set (None: all); 'train' or 'val' pick a split"""
+    frames: int | None = None
+    """frames per sequence (None: the preset's)"""
+    test_frames: int | None = None
+    """frames of each test sequence (None: the preset's; its default is --frames)"""
+    jobs: Annotated[int | None, arg(aliases=("-j",))] = None
+    """worker processes, one object each at a time (None: one per CPU, fewer for small sets); same files"""
+    crop_depth: bool = False
+    """also write depth_crop/ and mask_crop/ (depth and mask at the crops, K_crop)"""
+    seed: int | None = None
+    """seed (None: the set's); same seed, same files"""
+    preset: str | None = None
+    """capture preset of data.synth.PRESETS: default, small or tiny (None: the set's)"""
+    supersample: int | None = None
+    """colour anti-aliasing factor (None: the preset's)"""
+    crop_style: Literal["reference", "render"] | None = None
+    """reference: black outside the box as the reference crop; render: scene content"""
+    no_degrade: bool = False
+    """no noise, blur or exposure changes"""
+    no_occluder: bool = False
+    """no occluding post in the test sequences"""
 
 
-def run(argv: list[str]) -> int:
-    args = _parser().parse_args(argv)
-    from onepose_jax.data.synth import PRESETS, load_bundled, render_set
+def parse_args(argv: list[str]) -> RenderArgs:
+    return parse(RenderArgs, argv, prog="onepose render")
 
-    bundle = load_bundled(args.set)
-    preset = args.preset or bundle.preset
+
+def _config(args: RenderArgs, preset: str):
+    """The capture config: the preset with the command line's changes."""
+    from onepose_jax.data.synth import PRESETS
+
     if preset not in PRESETS:
-        print(f"onepose render: unknown preset {preset!r}; known: {sorted(PRESETS)}")
-        return 2
+        raise UsageError(f"unknown capture preset {preset!r}; presets: {', '.join(PRESETS)}")
     config = PRESETS[preset]
     changes = {}
     if args.frames is not None:
@@ -64,29 +79,41 @@ def run(argv: list[str]) -> int:
     if args.no_occluder:
         changes["occluder_test"] = False
     try:
-        config = replace(config, **changes)
-    except ValueError as err:
-        print(f"onepose render: {err}")
-        return 2
+        return replace(config, **changes)
+    except ValueError as err:  # CaptureConfig's checks: a bad --frames, --test-frames, ...
+        raise UsageError(str(err)) from None
+
+
+def _objects(bundle, names: str | None) -> list:
     objects = list(bundle.objects)
-    if args.objects:
-        names = [n.strip() for n in args.objects.split(",") if n.strip()]
-        by_name = {o.spec.name: o for o in objects}
-        picked = []
-        for n in names:
-            if n in ("train", "val"):
-                picked += bundle.split(n)
-            elif n in by_name:
-                picked.append(by_name[n])
-            else:
-                print(f"onepose render: no object {n!r} in set {bundle.name!r}; known: {', '.join(by_name)}")
-                return 2
-        objects = list(dict.fromkeys(picked))
-    seed = bundle.seed if args.seed is None else args.seed
+    if not names:
+        return objects
+    by_name = {o.spec.name: o for o in objects}
+    picked = []
+    for n in (n.strip() for n in names.split(",")):
+        if not n:
+            continue
+        if n in ("train", "val"):
+            picked += bundle.split(n)
+        elif n in by_name:
+            picked.append(by_name[n])
+        else:
+            raise UsageError(f"no object {n!r} in set {bundle.name!r}; known: {', '.join(by_name)}, train, val")
+    return list(dict.fromkeys(picked))
+
+
+def run(argv: list[str]) -> int:
+    args = parse_args(argv)
     if args.jobs is not None and args.jobs < 1:
-        print(f"onepose render: --jobs must be >= 1, got {args.jobs}")
-        return 2
-    out = Path(args.out)
+        raise UsageError(f"--jobs must be >= 1, got {args.jobs}")
+    from onepose_jax.data.synth import load_bundled, render_set
+
+    bundle = load_bundled(args.set)
+    preset = args.preset or bundle.preset
+    config = _config(args, preset)
+    objects = _objects(bundle, args.objects)
+    seed = bundle.seed if args.seed is None else args.seed
+    out = args.out
     out.mkdir(parents=True, exist_ok=True)
 
     start = time.perf_counter()

@@ -1,16 +1,18 @@
 """`onepose train loftr|matcher|export`: train our networks with the one trainer; export a run's checkpoint.
 
     onepose train loftr   [--workdir DIR] [--task.captures DIR ...] [--task.val-captures DIR ...] [--batch-size N]
-                          [--max-steps N] [--optim.lr LR] [...]
+                          [--max-steps N] [--lr LR] [...]
     onepose train matcher [--workdir DIR] [--task.captures DIR ...] [...]
     onepose train export  --workdir DIR --out DIR [--step best|last|N]
 
 Options come from the config dataclasses (`train.loftr_task.LoftrTaskConfig`, `train.matcher_task.
 MatcherTaskConfig`, `train.config.TrainConfig`) through tyro. Running the same command again resumes from the
-newest checkpoint in --workdir (a different configuration there is refused by the trainer).
+newest checkpoint in --workdir (a different configuration there is refused by the trainer). The defaults
+are the presets `train.config.LOFTR_TINY_TRAIN` / `MATCHER_TINY_TRAIN` (`TRAIN_PRESETS`) and the network
+presets of `nets.configs.PRESETS`. TrainConfig's fields (and its optimiser's) are flat: --workdir, --lr, ...
 """
 
-
+# no `from __future__ import annotations`: tyro resolves the annotations of the classes `arg_classes` builds
 import dataclasses
 import json
 import sys
@@ -18,26 +20,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
 
-from onepose_jax.train.config import OptimConfig, TrainConfig
+from onepose_jax.cli._args import UsageError, parse
+from onepose_jax.train.config import LOFTR_TINY_TRAIN, MATCHER_TINY_TRAIN, TrainConfig
 
 COMMAND = "train"
 HELP = "train the LoFTR (2D-2D) or the OnePose++ (2D-3D) matcher with the one trainer; export a checkpoint"
-
-#: the TINY LoFTR run's schedule on a CPU: lr 1e-3 (AdamW) after 200 warm-up steps from 0.1 lr, halved at
-#: 20k and 30k steps; LoFTR's own recipe (lr 8e-3 at batch 64, 1875 warm-up steps) is `train.config.LOFTR_OPTIM`.
-LOFTR_TINY_TRAIN = TrainConfig(
-    optim=OptimConfig(lr=1e-3, weight_decay=0.1, schedule="multistep", milestones_steps=(20_000, 30_000),
-                      gamma=0.5, warmup_steps=200, warmup_ratio=0.1, clip_norm=0.5),
-    batch_size=4, max_steps=40_000, seed=12345, workdir="runs/loftr_sfm_tiny", log_every=10, ckpt_every=50,
-    keep_last=3, val_every=200, best_metric="rendered_correct_per_pair", best_mode="max", progress=False,
-)
-#: the matcher's smoke-level schedule (SPEC 3's optimiser at lr 8e-4, accumulate 2; short run).
-MATCHER_TINY_TRAIN = TrainConfig(
-    optim=OptimConfig(lr=8e-4, weight_decay=0.1, schedule="multistep", milestones_steps=(3000, 6000),
-                      gamma=0.5, clip_norm=0.5, accum_steps=2),
-    batch_size=2, max_steps=10_000, seed=12345, workdir="runs/matcher_tiny", log_every=10, ckpt_every=100,
-    keep_last=3, progress=False,
-)
+NETWORKS = ("loftr", "matcher", "export")
 
 
 def arg_classes():
@@ -49,34 +37,37 @@ def arg_classes():
 
     @dataclass(frozen=True)
     class LoftrArgs:
-        """Train the 2D-2D LoFTR. preset: network size (`nets.configs`); init: a saved model folder
-        (`nets.checkpoint.save_model`) to start from instead of random weights (ignored on resume)."""
+        """Train the 2D-2D LoFTR (SfM LoFTR sizes) with the one trainer; the same command resumes."""
 
         preset: Literal["loftr_sfm_tiny", "loftr_sfm"] = "loftr_sfm_tiny"
+        """network size (nets.configs.PRESETS)"""
         init: str | None = None
+        """saved model folder (nets.checkpoint.save_model) to start from, not random weights (not on resume)"""
         task: LoftrTaskConfig = LoftrTaskConfig()
         train: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = LOFTR_TINY_TRAIN
 
-
     @dataclass(frozen=True)
     class MatcherArgs:
-        """Train the 2D-3D OnePose++ matcher. preset: network size; the point features come from the LoFTR
-        named by `task.loftr` (a shipped name or a saved model folder)."""
+        """Train the 2D-3D OnePose++ matcher with the one trainer; the point features come from the LoFTR
+        named by --task.loftr (a shipped name, a saved model folder or "random")."""
 
         preset: Literal["matcher_tiny", "matcher"] = "matcher_tiny"
+        """network size (nets.configs.PRESETS)"""
         task: MatcherTaskConfig = MatcherTaskConfig()
         train: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = MATCHER_TINY_TRAIN
 
-
     @dataclass(frozen=True)
     class ExportArgs:
-        """Export a training run's checkpoint as a model folder (`nets.checkpoint.save_model`).
-        step: "best" (by the run's best_metric), "last", or a step number."""
+        """Export a training run's checkpoint as a model folder (`nets.checkpoint.save_model`); reads only."""
 
         workdir: str
+        """the run folder (--workdir of onepose train)"""
         out: str
+        """model folder to write"""
         step: str = "best"
+        """best (by the run's best_metric), last, or a step number"""
         overwrite: bool = False
+        """replace --out if it exists"""
 
     return LoftrArgs, MatcherArgs, ExportArgs
 
@@ -84,14 +75,14 @@ def arg_classes():
 def _preset(name: str):
     from onepose_jax.nets import configs
 
-    return getattr(configs, name.upper())
+    return configs.preset(name)
 
 
 def _build_loftr(args):
     from flax import nnx
-    from onepose_jax.nets.checkpoint import encode_config, load_model
+    from onepose_jax.nets.checkpoint import load_model
     from onepose_jax.nets.loftr import LoFTR
-    from onepose_jax.train.config import config_to_dict
+    from onepose_jax.ops.files import encode_config
     from onepose_jax.train.loftr_task import (
         default_best_metric,
         make_loftr_data,
@@ -118,15 +109,14 @@ def _build_loftr(args):
         cfg = dataclasses.replace(cfg, best_metric=None)
     task = Task(make_loftr_loss(args.task), make_loftr_data(args.task), validate)
     extra = {"network": "loftr", "preset": args.preset, "model_config": encode_config(config),
-             "task": config_to_dict(args.task), "init": args.init}
+             "task": encode_config(args.task), "init": args.init}
     return model, task, cfg, extra
 
 
 def _build_matcher(args):
     from flax import nnx
-    from onepose_jax.nets.checkpoint import encode_config
     from onepose_jax.nets.matcher import OnePosePlusMatcher
-    from onepose_jax.train.config import config_to_dict
+    from onepose_jax.ops.files import encode_config
     from onepose_jax.train.loop import Task
     from onepose_jax.train.matcher_task import (
         init_backbone_from,
@@ -143,7 +133,7 @@ def _build_matcher(args):
     task = Task(make_matcher_loss(args.task), make_matcher_data(args.task, loftr), None)
     cfg = dataclasses.replace(args.train, val_every=0, best_metric=None)
     extra = {"network": "matcher", "preset": args.preset, "model_config": encode_config(config),
-             "task": config_to_dict(args.task)}
+             "task": encode_config(args.task)}
     return model, task, cfg, extra
 
 
@@ -169,10 +159,10 @@ def export_checkpoint(workdir: str | Path, out: str | Path, step: str = "best", 
     import jax
     import orbax.checkpoint as ocp
     from flax import nnx
-    from onepose_jax.nets.checkpoint import decode_config, save_model
+    from onepose_jax.nets.checkpoint import save_model
     from onepose_jax.nets.loftr import LoFTR
     from onepose_jax.nets.matcher import OnePosePlusMatcher
-    from onepose_jax.train.config import config_from_dict
+    from onepose_jax.ops.files import ConfigError, decode_config
     from onepose_jax.train.optim import make_optimizer, make_schedule
     from onepose_jax.train.step import merge_model, split_model
 
@@ -181,9 +171,14 @@ def export_checkpoint(workdir: str | Path, out: str | Path, step: str = "best", 
     if not cfg_file.is_file():
         raise FileNotFoundError(f"{cfg_file}: not a `onepose train` run folder (no config.json)")
     full = json.loads(cfg_file.read_text())
-    train_cfg = config_from_dict(TrainConfig, full["train"])
-    extra = full["extra"]
-    model_cfg = decode_config(extra["model_config"])
+    try:
+        train_cfg = decode_config(full["train"])
+        extra = full["extra"]
+        model_cfg = decode_config(extra["model_config"])
+    except (KeyError, TypeError, ConfigError) as err:
+        raise ConfigError(f"{cfg_file}: not a config written by `onepose train` ({type(err).__name__}: {err})") from None
+    if not isinstance(train_cfg, TrainConfig):
+        raise ConfigError(f"{cfg_file}: its 'train' entry is a {type(train_cfg).__name__}, not a TrainConfig")
     cls = {"loftr": LoFTR, "matcher": OnePosePlusMatcher}[extra["network"]]
     ckdir = workdir / "checkpoints"
     metas = {}
@@ -222,30 +217,28 @@ def export_checkpoint(workdir: str | Path, out: str | Path, step: str = "best", 
     return path, chosen
 
 
-def run(argv: list[str]) -> int:
-    import tyro
+def parse_args(argv: list[str]):
+    """(subcommand, its parsed dataclass: LoftrArgs, MatcherArgs or ExportArgs) of `onepose train` argv."""
+    if not argv or argv[0] not in NETWORKS:
+        what = argv[0] if argv else ""
+        raise UsageError(f"unknown network {what!r}; use loftr, matcher or export (see onepose train --help)")
+    what, rest = argv[0], argv[1:]
+    cls = dict(zip(NETWORKS, arg_classes(), strict=True))[what]
+    return what, parse(cls, rest, prog=f"onepose train {what}")
 
+
+def run(argv: list[str]) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(__doc__)
         return 0
-    what, rest = argv[0], argv[1:]
-    LoftrArgs, MatcherArgs, ExportArgs = arg_classes()
+    what, args = parse_args(argv)
     if what == "export":
-        args = tyro.cli(ExportArgs, args=rest, prog="onepose train export")
         path, step = export_checkpoint(args.workdir, args.out, args.step, overwrite=args.overwrite)
         from onepose_jax.nets.checkpoint import checkpoint_sha256
 
         print(f"exported step {step} of {args.workdir} to {path} (sha256 {checkpoint_sha256(path)})")
         return 0
-    if what not in ("loftr", "matcher"):
-        print(f"onepose train: unknown network {what!r}; use loftr, matcher or export", file=sys.stderr)
-        return 2
     from onepose_jax.train.parallel import maybe_initialize_distributed
 
     maybe_initialize_distributed()  # before any JAX computation (multi-host runs)
-    if what == "loftr":
-        args = tyro.cli(LoftrArgs, args=rest, prog="onepose train loftr", default=LoftrArgs())
-        return _run_training(*_build_loftr(args))
-    args = tyro.cli(MatcherArgs, args=rest, prog="onepose train matcher", default=MatcherArgs())
-    return _run_training(*_build_matcher(args))
-
+    return _run_training(*(_build_loftr if what == "loftr" else _build_matcher)(args))

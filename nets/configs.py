@@ -11,12 +11,16 @@ dominate the cost shrink ~16x), coarse d_model 96 with 4 heads of 24, fine d_mod
 under load (load average ~13): one jitted forward+backward with batch-statistics BatchNorm takes 2.5 s for
 a 256x256 LoFTR_SFM_TINY pair with 128 fine matches and 0.9 s for MATCHER_TINY (256x256 query, 1024 points,
 128 fine matches); compile 60-70 s once.
+
+All presets by name: `PRESETS` ("loftr_outdoor", "loftr_sfm", "loftr_sfm_tiny", "matcher", "matcher_tiny"),
+looked up with `preset(name)`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Literal
 
 _LAYER_KINDS = ("self", "cross")
 _ATTENTIONS = ("linear", "full")
@@ -159,6 +163,33 @@ MATCHER_TINY = MatcherConfig(
     coarse=TransformerConfig(96, 4, ("self", "cross") * 2),
     fine=TransformerConfig(32, 4, ("self", "cross")),
 )
+
+#: Every network preset by name (the lower-case name of its constant): what `onepose train --preset`,
+#: `onepose convert --preset` and `train.matcher_task.load_feature_loftr` accept. Look names up with `preset`.
+PRESETS: dict[str, LoFTRConfig | MatcherConfig] = {
+    "loftr_outdoor": LOFTR_OUTDOOR,
+    "loftr_sfm": LOFTR_SFM,
+    "loftr_sfm_tiny": LOFTR_SFM_TINY,
+    "matcher": MATCHER,
+    "matcher_tiny": MATCHER_TINY,
+}
+#: The keys of `PRESETS` as a type (the choices of the CLI's --preset options).
+PresetName = Literal["loftr_outdoor", "loftr_sfm", "loftr_sfm_tiny", "matcher", "matcher_tiny"]
+
+
+def preset(name: str, kind: type | None = None) -> LoFTRConfig | MatcherConfig:
+    """The network config preset `name` (a key of `PRESETS`; the constant's upper-case name works too).
+
+    `kind` (LoFTRConfig or MatcherConfig), when given, is the config class the caller needs. Raises ValueError
+    naming the valid presets for an unknown name or a preset of another kind.
+    """
+    config = PRESETS.get(name.lower()) if isinstance(name, str) else None
+    if config is None:
+        raise ValueError(f"unknown network preset {name!r}; presets: {', '.join(PRESETS)}")
+    if kind is not None and not isinstance(config, kind):
+        names = ", ".join(n for n, c in PRESETS.items() if isinstance(c, kind))
+        raise ValueError(f"preset {name} is a {type(config).__name__}, not a {kind.__name__} (presets: {names})")
+    return config
 
 
 def loftr_config_from_reference(cfg: dict, *, max_matches: int | None = None) -> LoFTRConfig:

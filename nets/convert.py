@@ -207,7 +207,7 @@ def model_class_and_preset(kind: str) -> tuple[type, Any]:
         raise ValueError(f"unknown model kind {kind!r}; choose one of {sorted(MODEL_KINDS)}")
     module, cls_name, preset, _ = MODEL_KINDS[kind]
     cls = getattr(importlib.import_module(module), cls_name)
-    config = getattr(importlib.import_module("onepose_jax.nets.configs"), preset)
+    config = importlib.import_module("onepose_jax.nets.configs").preset(preset)
     return cls, config
 
 

@@ -3,18 +3,15 @@
 Both networks train through the same `TrainConfig` (DESIGN convention 10); the presets below
 carry the torch reference's optimisation settings (SPEC 2.0 table for LoFTR, SPEC 3 for the
 2D-3D matcher). Steps are *optimiser updates*: with gradient accumulation one step consumes
-`accum_steps` micro-batches.
+`accum_steps` micro-batches. Every training preset by name, the CPU runs' `LOFTR_TINY_TRAIN` /
+`MATCHER_TINY_TRAIN` (the `onepose train` defaults) included: `TRAIN_PRESETS` (end of the file).
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import math
-import types
-import typing
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Literal
 
 
 @dataclass(frozen=True)
@@ -163,31 +160,37 @@ TINY_TRAIN = TrainConfig(
 )
 
 
-def config_to_dict(cfg: Any) -> dict[str, Any]:
-    """Nested dataclass -> plain JSON-able dict (tuples become lists)."""
-    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+# ------------------------------------------------------------------------------------- training presets
+
+#: The TINY LoFTR run's schedule on a CPU (`onepose train loftr`'s defaults): lr 1e-3 (AdamW) after 200
+#: warm-up steps from 0.1 lr, halved at 20k and 30k steps; LoFTR's own recipe (lr 8e-3 at batch 64, 1875
+#: warm-up steps) is `LOFTR_OPTIM`.
+LOFTR_TINY_TRAIN = TrainConfig(
+    optim=OptimConfig(lr=1e-3, weight_decay=0.1, schedule="multistep", milestones_steps=(20_000, 30_000),
+                      gamma=0.5, warmup_steps=200, warmup_ratio=0.1, clip_norm=0.5),
+    batch_size=4, max_steps=40_000, seed=12345, workdir="runs/loftr_sfm_tiny", log_every=10, ckpt_every=50,
+    keep_last=3, val_every=200, best_metric="rendered_correct_per_pair", best_mode="max", progress=False,
+)
+#: The matcher's smoke-level schedule (`onepose train matcher`'s defaults): SPEC 3's optimiser at lr 8e-4,
+#: accumulate 2; short run.
+MATCHER_TINY_TRAIN = TrainConfig(
+    optim=OptimConfig(lr=8e-4, weight_decay=0.1, schedule="multistep", milestones_steps=(3000, 6000),
+                      gamma=0.5, clip_norm=0.5, accum_steps=2),
+    batch_size=2, max_steps=10_000, seed=12345, workdir="runs/matcher_tiny", log_every=10, ckpt_every=100,
+    keep_last=3, progress=False,
+)
+
+#: Every training preset by name; `train_preset(name)` looks one up.
+TRAIN_PRESETS: dict[str, TrainConfig] = {
+    "loftr_tiny": LOFTR_TINY_TRAIN,
+    "matcher_tiny": MATCHER_TINY_TRAIN,
+    "onepose_plus": ONEPOSE_PLUS_TRAIN,
+    "tiny": TINY_TRAIN,
+}
 
 
-def _coerce(tp: Any, value: Any) -> Any:
-    """Rebuild one field value of declared type `tp` from its JSON form."""
-    if dataclasses.is_dataclass(tp) and isinstance(value, dict):
-        return config_from_dict(tp, value)
-    origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        if value is None:
-            return None
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        return _coerce(args[0], value) if len(args) == 1 else value
-    if origin is tuple and isinstance(value, list):
-        return tuple(value)
-    return value
-
-
-def config_from_dict(cls: type, data: dict[str, Any]) -> Any:
-    """Inverse of config_to_dict for the dataclass `cls`; unknown keys are an error."""
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(data) - names
-    if unknown:
-        raise ValueError(f"{cls.__name__}: unknown config keys {sorted(unknown)}")
-    return cls(**{k: _coerce(hints[k], v) for k, v in data.items()})
+def train_preset(name: str) -> TrainConfig:
+    """The training preset `name` (a key of `TRAIN_PRESETS`); ValueError naming the valid ones otherwise."""
+    if name not in TRAIN_PRESETS:
+        raise ValueError(f"unknown training preset {name!r}; presets: {', '.join(TRAIN_PRESETS)}")
+    return TRAIN_PRESETS[name]

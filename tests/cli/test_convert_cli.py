@@ -88,8 +88,9 @@ def test_undetectable_kind_and_unknown_preset(tmp_path, capsys):
     rc = main(["convert", "--input", str(tmp_path / "other.pth"), "--output", str(tmp_path / "o")])
     assert rc == 1 and "cannot tell the model kind" in capsys.readouterr().err
     rc = main(["convert", "--input", str(tmp_path / "other.pth"), "--output", str(tmp_path / "o"),
-               "--model", "matcher", "--preset", "LOFTR_SFM"])
-    assert rc == 1 and "preset LOFTR_SFM is a LoFTRConfig" in capsys.readouterr().err
+               "--model", "matcher", "--preset", "loftr_sfm"])
+    err = capsys.readouterr().err  # a preset that does not fit the kind is a command-line error: status 2
+    assert rc == 2 and "preset loftr_sfm is a LoFTRConfig, not a MatcherConfig (presets: matcher, matcher_tiny)" in err
 
 
 def test_kornia_loftr_checkpoint_converts(tmp_path, capsys):

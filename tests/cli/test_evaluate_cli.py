@@ -60,8 +60,8 @@ def test_evaluate_cli_report(cereal_capture, tmp_path, capsys):
     assert "rendered/textured" in printed and "sift" in printed
 
 
-def test_evaluate_cli_rejects_bad_input(tmp_path):
-    with pytest.raises(SystemExit, match="multiple of 8"):
-        main(["evaluate", "--size", "60", "--out", str(tmp_path)])
-    with pytest.raises(SystemExit, match="no render.json"):
-        main(["evaluate", "--captures", str(tmp_path), "--out", str(tmp_path / "o")])
+def test_evaluate_cli_rejects_bad_input(tmp_path, capsys):
+    assert main(["evaluate", "--size", "60", "--out", str(tmp_path)]) == 2
+    assert "multiple of 8" in capsys.readouterr().err
+    assert main(["evaluate", "--captures", str(tmp_path), "--out", str(tmp_path / "o")]) == 1
+    assert "no render.json" in capsys.readouterr().err

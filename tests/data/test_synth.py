@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from onepose_jax.cli.render import run as render_cli
+from onepose_jax.cli.main import main as onepose_main
 from onepose_jax.data import onepose as op
 from onepose_jax.data.objects import ObjectSpec, build_object
 from onepose_jax.data.raycast import raycast_depth
@@ -16,6 +16,11 @@ from onepose_jax.data.scenes import BACKDROP_PHOTOS, HELDOUT_BACKDROPS
 from onepose_jax.data.synth import DEPTH_SCALE, PRESETS, load_bundled, render_capture
 
 TINY = replace(PRESETS["tiny"], frames=3, occluder_test=False)
+
+
+def render_cli(argv: list[str]) -> int:
+    """`onepose render ARGV`: its exit status (errors are printed on stderr by cli.main)."""
+    return onepose_main(["render", *argv])
 SPEC = ObjectSpec("duck", "mesh:duck", 0.15, "asset")
 # Depth PNGs hold 0.1 mm steps: rounding is at most 0.05 mm, and the rendered depth agrees with the ray
 # cast to 5 um (tests/data/test_render_geometry.py), so 0.06 mm bounds the stored error.
@@ -153,11 +158,11 @@ def test_cli_renders_and_reader_accepts(tmp_path, capsys):
     assert backdrops == {"0002-cereal-textured": list(BACKDROP_PHOTOS),
                          "0013-stone-lowtexture": list(HELDOUT_BACKDROPS)}
     assert render_cli(["--out", str(out), "--objects", "teapot"]) == 2
-    assert "no object 'teapot'" in capsys.readouterr().out
+    assert "no object 'teapot'" in capsys.readouterr().err
     assert render_cli(["--out", str(out), "--jobs", "0"]) == 2
-    assert "--jobs must be >= 1" in capsys.readouterr().out
+    assert "--jobs must be >= 1" in capsys.readouterr().err
     assert render_cli(["--out", str(out), "--test-frames", "0"]) == 2
-    assert "test_frames must be >= 1" in capsys.readouterr().out
+    assert "test_frames must be >= 1" in capsys.readouterr().err
 
 
 def test_backgrounds_and_occluders_draw_their_photographs_from_the_given_pool():

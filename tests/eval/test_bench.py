@@ -119,11 +119,11 @@ def test_bfloat16_switch_makes_convs_and_dots_bf16():
 
 
 def test_cli_refuses_bad_arguments(tmp_path, capsys):
-    from onepose_jax.cli.bench import run
+    from onepose_jax.cli.main import main
 
-    assert run(["nets", "--models", "matcher"]) == 1
+    assert main(["bench", "nets", "--models", "matcher"]) == 2  # a command-line error
     assert "--reference-repo" in capsys.readouterr().err
-    assert run(["nets", "--reference-repo", str(tmp_path)]) == 1
+    assert main(["bench", "nets", "--reference-repo", str(tmp_path)]) == 1
     assert "not a OnePose_Plus_Plus checkout" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        run(["nets", "--max-matches", "-3"])
+    assert main(["bench", "nets", "--max-matches", "-3"]) == 2
+    assert main(["bench", "nets", "--max-matches", "many"]) == 2  # not a number: tyro's parse error

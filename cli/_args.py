@@ -1,0 +1,40 @@
+"""What every `onepose` command shares: the tyro parse call and the error for a bad command line.
+
+Each command's options are one frozen dataclass (its fields are the flags: `snake_case` -> `--kebab-case`,
+`bool` fields are plain flags, `tuple[X, ...]` fields take one or more values, `Positional[...]` fields are
+positional). `parse` turns argv into that dataclass with the same tyro settings for every command.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+
+
+class UsageError(ValueError):
+    """A command line that parses but makes no sense (a value out of range, an unknown name, a missing
+    option that another one needs): `onepose` prints it as one line and exits with status 2."""
+
+
+def parse(cls: type[T], argv: Sequence[str], prog: str, default: Any = None) -> T:
+    """Parse `argv` into the dataclass `cls` (help text: the class and field docstrings).
+
+    tyro settings of every command: no `--flag / --no-flag` pairs (a `bool` field defaulting to False is
+    `--flag`, one defaulting to True is `--no-flag`). `--help` and parse errors exit through SystemExit (0 / 2)
+    after tyro has printed the help or the error.
+    """
+    import tyro
+
+    kwargs = {} if default is None else {"default": default}
+    return tyro.cli(cls, args=list(argv), prog=prog, config=(tyro.conf.FlagCreatePairsOff,), **kwargs)
+
+
+def check_weights(path: Path | None) -> None:
+    """Fail fast (before rendering or importing JAX) when a `--weights` folder does not exist."""
+    if path is not None and not path.is_dir():
+        kind = "not a folder" if path.exists() else "no such checkpoint folder"
+        raise FileNotFoundError(f"{path}: {kind} (give a folder written by `onepose convert` or `onepose train "
+                                "export`, or leave --weights out for the shipped weights)")

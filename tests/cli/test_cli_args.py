@@ -1,0 +1,274 @@
+"""Every `onepose` command: the documented flags parse into its dataclass, --help works, and bad input gives one
+line `onepose <command>: error: ...` with exit status 2 (command line) or 1 (input), never a traceback."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from onepose_jax.cli import bench, convert, demo, evaluate, render, report
+from onepose_jax.cli import train as train_cli
+from onepose_jax.cli._args import UsageError
+from onepose_jax.cli.main import is_user_error, main
+
+COMMANDS = ("bench", "convert", "demo", "evaluate", "render", "report", "train")
+
+# ------------------------------------------------------------------------------------ documented flags
+
+
+def test_render_flags():
+    a = render.parse_args("--out D --objects val --preset tiny --frames 32 --jobs 1 --no-occluder --set default".split())
+    assert (a.out, a.objects, a.preset, a.frames, a.jobs, a.no_occluder, a.set) == (
+        Path("D"), "val", "tiny", 32, 1, True, "default")
+    a = render.parse_args("--out D -j 2 --test-frames 3 --seed 4 --supersample 2 --crop-style render --crop-depth "
+                          "--no-degrade".split())
+    assert (a.jobs, a.test_frames, a.seed, a.supersample, a.crop_style, a.crop_depth, a.no_degrade) == (
+        2, 3, 4, 2, "render", True, True)
+    assert not a.no_occluder and a.objects is None and a.preset is None
+
+
+def test_evaluate_flags():
+    a = evaluate.parse_args("--captures A B --weights W --size 256 --thr 0.2 0.5 --pictures --no-sift --no-stereo "
+                            "--seed 1 --out O --rendered 3 --homography 2".split())
+    assert a == evaluate.EvaluateArgs(captures=(Path("A"), Path("B")), weights=Path("W"), size=256, rendered=3,
+                                      homography=2, no_stereo=True, no_sift=True, thr=(0.2, 0.5), pictures=True,
+                                      seed=1, out=Path("O"))
+    d = evaluate.parse_args([])
+    assert d.captures == () and d.thr == () and d.weights is None and d.size == 192 and d.out == Path("out/evaluate")
+    assert not (d.pictures or d.no_sift or d.no_stereo)
+
+
+def test_demo_flags():
+    a = demo.parse_args("--out O --object vase --pairs 2 --size 128 --weights W --seed 3".split())
+    assert a == demo.DemoArgs(out=Path("O"), object="vase", pairs=2, size=128, weights=Path("W"), seed=3)
+    assert demo.parse_args([]) == demo.DemoArgs()
+
+
+def test_bench_flags():
+    a = bench.parse_args("nets --reference-repo P --threads 1 --points 2000 --thresholds 0 --repeats 3 --no-stages "
+                         "--max-matches default --dtype bfloat16 --json F --models matcher".split())
+    assert a == bench.BenchArgs(what="nets", reference_repo=Path("P"), threads=1, repeats=3, points=(2000,),
+                                thresholds=("0",), dtype="bfloat16", max_matches="default", models=("matcher",),
+                                no_stages=True, json=Path("F"))
+    a = bench.parse_args("nets --points 2000 15000 --thresholds config 0 --max-matches 64 --models matcher loftr "
+                         "--precision highest --warmup 0".split())
+    assert (a.points, a.thresholds, a.max_matches, a.models, a.precision, a.warmup) == (
+        (2000, 15000), ("config", "0"), 64, ("matcher", "loftr"), "highest", 0)
+    assert bench.parse_args(["nets"]).max_matches == "auto"
+
+
+def test_report_flags():
+    a = report.parse_args("F --cm-degree 2 10 --proj2d-px 10 --add-fraction 0.2".split())
+    assert a == report.ReportArgs(results=Path("F"), cm_degree=(2.0, 10.0), add_fraction=0.2, proj2d_px=10.0)
+    from onepose_jax.eval.metrics import REFERENCE_THRESHOLDS as ref
+
+    d = report.parse_args(["F"])  # the defaults are the reference's thresholds
+    assert (d.cm_degree, d.add_fraction, d.proj2d_px) == (ref.cm_degree, ref.add_fraction, ref.proj2d_px)
+
+
+def test_convert_flags():
+    a = convert.parse_args("--input X --output Y".split())
+    assert a == convert.ConvertArgs(input=Path("X"), output=Path("Y"))
+    a = convert.parse_args(["--input", "X", "--output", "Y", "--model", "matcher", "--preset", "matcher_tiny",
+                            "--strip-prefix", "", "--temp-bug-fix", "true", "--overwrite"])
+    assert (a.model, a.preset, a.strip_prefix, a.temp_bug_fix, a.overwrite) == ("matcher", "matcher_tiny", "",
+                                                                                   "true", True)
+
+
+def test_train_flags():
+    what, a = train_cli.parse_args("loftr --workdir W --task.captures A B --task.size 192 --val-every 150 --lr 1e-3 "
+                                   "--schedule cosine --warmup-steps 50 --cosine-final-ratio 0.02 --max-steps 3600 "
+                                   "--seed 1 --task.data-seed 1 --init I --no-tensorboard".split())
+    from onepose_jax.train.config import LOFTR_TINY_TRAIN
+
+    assert what == "loftr" and a.init == "I" and a.preset == "loftr_sfm_tiny"
+    assert a.task.captures == ("A", "B") and a.task.size == 192 and a.task.data_seed == 1
+    t = a.train
+    assert (t.workdir, t.val_every, t.max_steps, t.seed, t.tensorboard) == ("W", 150, 3600, 1, False)
+    assert (t.optim.lr, t.optim.schedule, t.optim.warmup_steps, t.optim.cosine_final_ratio) == (
+        1e-3, "cosine", 50, 0.02)
+    assert t.batch_size == LOFTR_TINY_TRAIN.batch_size  # the rest: the preset's
+    what, a = train_cli.parse_args("matcher --workdir M --task.captures A --task.loftr random".split())
+    assert what == "matcher" and a.task.loftr == "random" and a.train.optim.accum_steps == 2
+    what, a = train_cli.parse_args("export --workdir W --out O --step last --overwrite".split())
+    assert (what, a.workdir, a.out, a.step, a.overwrite) == ("export", "W", "O", "last", True)
+    with pytest.raises(UsageError, match="unknown network"):
+        train_cli.parse_args(["nosuch"])
+
+
+# ------------------------------------------------------------------------------------------------- help
+
+
+@pytest.mark.parametrize("argv", [[c, "--help"] for c in COMMANDS] + [["train", "loftr", "--help"],
+                                                                      ["train", "export", "-h"], ["--help"], []])
+def test_help_exits_0(argv, capsys):
+    assert main(argv) == 0
+    assert "usage" in capsys.readouterr().out.lower() or argv[0] == "train"
+
+
+def test_top_level_help_is_fast_and_imports_no_jax():
+    code = ("import sys; from onepose_jax.cli.main import main; rc = main(['--help']); "
+            "heavy = [m for m in ('jax', 'torch', 'cv2', 'flax') if m in sys.modules]; "
+            "assert rc == 0 and not heavy, heavy")
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, timeout=60)
+
+
+# ------------------------------------------------------------------------------------------- bad inputs
+
+
+def _bad_inputs(tmp: Path) -> list[tuple[list[str], int, str]]:
+    (tmp / "empty.json").write_text("")
+    (tmp / "bad.json").write_text("{not json")
+    (tmp / "list.json").write_text("[1, 2]")
+    return [
+        (["report", str(tmp / "missing.json")], 1, "missing.json"),
+        (["report", str(tmp / "bad.json")], 1, "bad.json: not a results JSON"),
+        (["report", str(tmp / "empty.json")], 1, "empty.json: not a results JSON"),
+        (["report", str(tmp / "list.json")], 1, "list.json: not a results JSON"),
+        (["report", str(tmp)], 1, "a folder"),
+        (["render", "--out", str(tmp / "r"), "--set", "nosuch"], 1, "no bundled set 'nosuch'"),
+        (["render", "--out", str(tmp / "r"), "--preset", "nosuch"], 2, "unknown capture preset 'nosuch'"),
+        (["render", "--out", str(tmp / "r"), "--objects", "teapot"], 2, "no object 'teapot'"),
+        (["render", "--out", str(tmp / "r"), "--jobs", "0"], 2, "--jobs must be >= 1"),
+        (["render", "--out", str(tmp / "r"), "--test-frames", "0"], 2, "test_frames must be >= 1"),
+        (["evaluate", "--weights", "/nonexistent", "--out", str(tmp / "e")], 1, "/nonexistent: no such checkpoint"),
+        (["evaluate", "--size", "60", "--out", str(tmp / "e")], 2, "--size must be a positive multiple of 8"),
+        (["evaluate", "--captures", str(tmp), "--out", str(tmp / "e")], 1, "no render.json"),
+        (["demo", "--object", "teapot", "--out", str(tmp / "d")], 2, "not a bundled validation object"),
+        (["demo", "--weights", str(tmp / "none"), "--out", str(tmp / "d")], 1, "no such checkpoint folder"),
+        (["convert", "--input", "/nonexistent", "--output", str(tmp / "o")], 1, "/nonexistent: no such file"),
+        (["bench", "nets", "--models", "matcher"], 2, "needs --reference-repo"),
+        (["bench", "nets", "--reference-repo", str(tmp)], 1, "not a OnePose_Plus_Plus checkout"),
+        (["bench", "nets", "--max-matches", "-3"], 2, "--max-matches must be"),
+        (["train", "nosuch"], 2, "unknown network 'nosuch'"),
+        (["train", "export", "--workdir", str(tmp), "--out", str(tmp / "x")], 1, "not a `onepose train` run"),
+    ]
+
+
+def test_bad_inputs_give_one_line_and_exit_status(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("ONEPOSE_DEBUG", raising=False)
+    for argv, status, words in _bad_inputs(tmp_path):
+        rc = main(argv)
+        err = capsys.readouterr().err
+        assert rc == status, (argv, rc, err)
+        assert err.startswith(f"onepose {argv[0]}: error: ") and words in err, (argv, err)
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, (argv, err)
+    assert not (tmp_path / "r").exists() and not (tmp_path / "e").exists()  # nothing ran
+
+
+def test_parse_errors_exit_2(capsys):
+    assert main(["report"]) == 2  # missing positional: tyro's message
+    assert main(["render", "--out", "x", "--no-such-flag"]) == 2
+    assert main(["bench", "nets", "--dtype", "float16"]) == 2
+    assert main(["convert", "--input", "X", "--output", "Y", "--preset", "LOFTR_SFM"]) == 2  # choices are lower-case
+    assert main(["nosuch"]) == 2
+    assert "unknown command 'nosuch'" in capsys.readouterr().err
+
+
+def test_debug_shows_the_traceback(tmp_path, capsys, monkeypatch):
+    missing = str(tmp_path / "missing.json")
+    monkeypatch.delenv("ONEPOSE_DEBUG", raising=False)
+    for argv in (["--debug", "report", missing], ["report", missing, "--debug"]):
+        with pytest.raises(FileNotFoundError, match="missing.json"):
+            main(argv)
+    monkeypatch.setenv("ONEPOSE_DEBUG", "1")
+    with pytest.raises(FileNotFoundError):
+        main(["report", missing])
+    # as a process (a check that fails before any heavy import, so it takes a second)
+    env = {**os.environ, "ONEPOSE_DEBUG": "0"}
+    argv = [sys.executable, "-m", "onepose_jax.cli.main", "render", "--out", str(tmp_path / "r"), "--jobs", "0"]
+    proc = subprocess.run([*argv, "--debug"], capture_output=True, text=True, timeout=60, env=env)
+    assert proc.returncode == 1 and "Traceback" in proc.stderr and "UsageError: --jobs must be >= 1" in proc.stderr
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=60, env=env)
+    assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
+        "onepose render: error: --jobs must be >= 1, got 0"]
+
+
+def test_bugs_keep_their_traceback(monkeypatch):
+    def broken(argv):
+        np.zeros(2).reshape(3)  # a ValueError from numpy: a bug, not bad input
+
+    monkeypatch.delenv("ONEPOSE_DEBUG", raising=False)
+    monkeypatch.setattr(report, "run", broken)
+    with pytest.raises(ValueError, match="reshape"):
+        main(["report", "x"])
+    monkeypatch.setattr(report, "run", lambda argv: {}["key"])
+    with pytest.raises(KeyError):
+        main(["report", "x"])
+
+
+def test_ctrl_c_exits_130(monkeypatch, capsys):
+    def interrupted(argv):
+        raise KeyboardInterrupt
+
+    monkeypatch.delenv("ONEPOSE_DEBUG", raising=False)
+    monkeypatch.setattr(report, "run", interrupted)
+    assert main(["report", "x"]) == 130
+    assert capsys.readouterr().err.strip() == "onepose report: interrupted"
+
+
+def test_which_errors_are_user_errors():
+    from onepose_jax.data.validate import CaptureError
+    from onepose_jax.nets.checkpoint import CheckpointError
+    from onepose_jax.nets.configs import preset
+    from onepose_jax.nets.torch_reader import TorchCheckpointError
+
+    for err in (CaptureError("x"), CheckpointError("x"), TorchCheckpointError("x"), UsageError("x"),
+                FileNotFoundError(2, "No such file", "f"), PermissionError("p"), IsADirectoryError("d"),
+                NotADirectoryError("d"), FileExistsError("e"), OSError(28, "No space left on device"),
+                OSError(30, "Read-only file system")):
+        assert is_user_error(err), err
+    assert not is_user_error(OSError(5, "Input/output error"))
+    assert not is_user_error(KeyError("k")) and not is_user_error(TypeError("t"))
+    with pytest.raises(ValueError) as bad_json:
+        json.loads("")
+    assert is_user_error(bad_json.value)
+    with pytest.raises(ValueError) as ours:
+        preset("nosuch")
+    assert is_user_error(ours.value)  # a plain ValueError raised by our own code
+    with pytest.raises(ValueError) as numpy_bug:
+        np.zeros(2).reshape(3)
+    assert not is_user_error(numpy_bug.value)  # raised inside numpy: a bug
+
+
+# ------------------------------------------------------------------------------------------------ presets
+
+
+def test_preset_registries():
+    from onepose_jax.nets import configs
+    from onepose_jax.train import config as train_config
+
+    assert set(configs.PRESETS) == set(configs.PresetName.__args__)
+    assert configs.preset("loftr_sfm") is configs.LOFTR_SFM and configs.preset("MATCHER_TINY") is configs.MATCHER_TINY
+    with pytest.raises(ValueError, match="unknown network preset 'nosuch'; presets: loftr_outdoor, loftr_sfm"):
+        configs.preset("nosuch")
+    with pytest.raises(ValueError, match="preset matcher is a MatcherConfig, not a LoFTRConfig"):
+        configs.preset("matcher", configs.LoFTRConfig)
+    assert train_config.train_preset("loftr_tiny") is train_config.LOFTR_TINY_TRAIN
+    assert train_config.TRAIN_PRESETS["matcher_tiny"] is train_config.MATCHER_TINY_TRAIN
+    with pytest.raises(ValueError, match="unknown training preset 'x'; presets: loftr_tiny"):
+        train_config.train_preset("x")
+
+
+# ----------------------------------------------------------------------------- demo/evaluate: one pipeline
+
+
+def test_demo_and_evaluate_tables_come_from_the_shared_report():
+    from onepose_jax.eval import match_eval as me
+
+    fig = {"n_pairs": 8, "precision": 0.823, "precision_pooled": 0.8, "precision_strict": 0.1,
+           "matches_per_pair": 325.5, "auc@5": 0.329, "auc@10": 0.586, "auc@20": 0.793}
+    report = {"results": {"loftr": {"rendered": fig}, "sift": {"rendered": {**fig, "precision": 0.768}}},
+              "breakdown": {}}
+    # the README's demo table
+    assert me.summary_table(report).splitlines() == [
+        "matcher   precision@3px  matches/pair   AUC@5  AUC@10  AUC@20",
+        "loftr             0.823         325.5   0.329   0.586   0.793",
+        "sift              0.768         325.5   0.329   0.586   0.793"]
+    lines = me.results_table(report).splitlines()
+    assert lines[0].split() == ["matcher", "set", "pairs", "precision", "pooled", "at", "1px", "matches", "AUC@5",
+                                "AUC@10", "AUC@20"]
+    assert lines[1].split()[:4] == ["loftr", "rendered", "8", "0.823"]
