@@ -1,1 +1,22 @@
-"""onepose_jax.ops."""
+"""onepose_jax.ops: pure array functions (JAX and numpy), the base layer every other layer builds on.
+
+Geometry (SE(3), projection, the depth warp and occlusion rule, pose errors, rigidity), attention, matching
+(dual-softmax, mutual nearest neighbours, fixed-size extraction), fine matching, position encodings, feature
+sampling, losses; and the file plumbing (`ops.files`: atomic writes, the config codec).
+"""
+
+from onepose_jax.ops._exports import lazy_exports
+
+__all__, __getattr__, __dir__ = lazy_exports(__name__, {
+    "files": ("ConfigError", "atomic_dir", "atomic_write_bytes", "atomic_write_text", "decode_config",
+              "encode_config", "load_config", "save_config"),
+    "geometry": ("assert_rigid", "backproject", "camera_center", "compose", "depth_consistent", "invert",
+                 "is_rigid", "make_transform", "points_visible", "pose_errors", "project", "project_points",
+                 "quat_wxyz_to_matrix", "matrix_to_quat_wxyz", "relative_pose", "rotation_error_deg",
+                 "sample_depth", "transform_points", "warp_with_depth", "axis_angle_to_matrix",
+                 "matrix_to_axis_angle"),
+    "attention": ("full_attention", "linear_attention"),
+    "matching": ("dual_softmax", "extract_matches", "mutual_nearest"),
+    "fine": ("fine_expectation",),
+    "sampling": ("sample_bilinear", "sample_nearest"),
+})
