@@ -13,7 +13,7 @@ __all__, __getattr__, __dir__ = lazy_exports(__name__, {
     "geometry": ("assert_rigid", "backproject", "camera_center", "compose", "depth_consistent", "invert",
                  "is_rigid", "make_transform", "points_visible", "pose_errors", "project", "project_points",
                  "quat_wxyz_to_matrix", "matrix_to_quat_wxyz", "relative_pose", "rotation_error_deg",
-                 "sample_depth", "transform_points", "warp_with_depth", "axis_angle_to_matrix",
+                 "grid_index", "sample_depth", "transform_points", "warp_with_depth", "axis_angle_to_matrix",
                  "matrix_to_axis_angle"),
     "attention": ("full_attention", "linear_attention"),
     "matching": ("dual_softmax", "extract_matches", "mutual_nearest"),

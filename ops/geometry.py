@@ -21,7 +21,7 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 
 #: an array of either kind (see the module docstring); lists are accepted where numpy is
 AnyArray = Array | np.ndarray
@@ -178,32 +178,43 @@ def backproject(
 Lookup = Literal["round", "floor"]
 
 
-def _to_int(xp, x, lo: float, hi: float):
-    """Float pixel coordinates to int32, clipped to `[lo, hi]` first (NaN and inf -> lo) so the cast is defined."""
-    x = xp.where(xp.isfinite(x), x, lo)
-    return xp.clip(x, lo, hi).astype(xp.int32)
+def grid_index(
+    kpts: Float[AnyArray, "*b 2"], hw: tuple[int, int], lookup: Lookup = "round"
+) -> tuple[Int[AnyArray, "*b"], Int[AnyArray, "*b"], Bool[AnyArray, "*b"]]:
+    """Integer cell `(x, y)` of continuous positions `kpts` `[..., 2]` on an `(H, W)` grid, and whether it is on
+    the grid: `(x [...], y [...], inside [...])`, x and y clipped to the grid (so they always index it).
+
+    `lookup`: the rounded position (half to even, as `torch.round`) or the truncated one (`floor`, LoFTR's
+    `.long()` of a positive coordinate). Non-finite positions count as outside.
+    """
+    if lookup not in ("round", "floor"):
+        raise ValueError(f"lookup must be 'round' or 'floor', got {lookup!r}")
+    xp = _xp(kpts)
+    kpts = _as(xp, kpts)
+    pick = xp.round if lookup == "round" else xp.floor
+    h, w = hw
+
+    def to_int(v, hi):  # clip before the cast (NaN and inf -> -1), so the cast is defined
+        v = pick(v)
+        return xp.clip(xp.where(xp.isfinite(v), v, -1), -1, hi).astype(xp.int32)
+
+    x, y = to_int(kpts[..., 0], w), to_int(kpts[..., 1], h)
+    inside = (x >= 0) & (x < w) & (y >= 0) & (y < h)
+    return xp.clip(x, 0, w - 1), xp.clip(y, 0, h - 1), inside
 
 
 def sample_depth(
     depth: Float[AnyArray, "H W"], kpts: Float[AnyArray, "N 2"], lookup: Lookup = "round"
 ) -> tuple[Float[AnyArray, " N"], Bool[AnyArray, " N"]]:
-    """Depth at pixels `kpts` `[N, 2]` (x, y): `(value [N], inside [N])`, value 0 outside the map.
-
-    `lookup`: the pixel read is the rounded position (half to even, as `torch.round`) or the truncated one
-    (`floor`, LoFTR's `.long()` of a positive coordinate). Non-finite positions count as outside.
-    """
-    if lookup not in ("round", "floor"):
-        raise ValueError(f"lookup must be 'round' or 'floor', got {lookup!r}")
+    """Depth at pixels `kpts` `[N, 2]` (x, y): `(value [N], inside [N])`, value 0 outside the map; the pixel
+    read is `grid_index(kpts, depth.shape, lookup)`."""
     xp = _xp(depth, kpts)
     depth, kpts = _as(xp, depth), _as(xp, kpts)
     if depth.ndim != 2:
         raise ValueError(f"depth must be a depth map [H, W], got shape {tuple(depth.shape)}")
     _check_last(kpts, 2, "kpts", "pixel coordinates (x, y)")
-    h, w = depth.shape
-    pick = xp.round if lookup == "round" else xp.floor
-    x, y = _to_int(xp, pick(kpts[..., 0]), -1, w), _to_int(xp, pick(kpts[..., 1]), -1, h)
-    inside = (x >= 0) & (x < w) & (y >= 0) & (y < h)
-    value = depth[xp.clip(y, 0, h - 1), xp.clip(x, 0, w - 1)]
+    x, y, inside = grid_index(kpts, depth.shape, lookup)
+    value = depth[y, x]
     return xp.where(inside, value, xp.zeros_like(value)), inside
 
 

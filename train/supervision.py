@@ -17,7 +17,7 @@ from typing import Literal, NamedTuple
 
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
-from onepose_jax.ops.geometry import invert, relative_pose, warp_with_depth
+from onepose_jax.ops.geometry import grid_index, invert, relative_pose, warp_with_depth
 
 
 @dataclass(frozen=True)
@@ -74,18 +74,10 @@ def coarse_grid(hw: tuple[int, int], stride: int, dtype=jnp.float32) -> Float[Ar
     return (stride * jnp.stack([cols.reshape(-1), rows.reshape(-1)], -1)).astype(dtype)
 
 
-def _to_int(x: Array, lo: float, hi: float) -> Array:
-    """Float cell coordinates to int32, clipped to `[lo, hi]` first (NaN -> lo) so the cast is defined."""
-    x = jnp.where(jnp.isfinite(x), x, lo)
-    return jnp.clip(x, lo, hi).astype(jnp.int32)
-
-
 def _nearest_cell(w_kpts: Array, stride: int, hw_c: tuple[int, int]) -> tuple[Array, Array]:
     """Nearest coarse cell (rounded `w / stride`) of warped pixels; returns `(index, inside)`, index 0 outside."""
     h_c, w_c = hw_c
-    col = _to_int(jnp.round(w_kpts[:, 0] / stride), -1, w_c)
-    row = _to_int(jnp.round(w_kpts[:, 1] / stride), -1, h_c)
-    inside = (col >= 0) & (col < w_c) & (row >= 0) & (row < h_c)
+    col, row, inside = grid_index(w_kpts / stride, (h_c, w_c), "round")
     return jnp.where(inside, col + row * w_c, 0), inside
 
 
