@@ -17,13 +17,53 @@ from ._load import (
     KPT_TOL_PX,
     Fixture,
     build_loaded,
-    check_conf,
     check_match_set,
     fixture_config,
     fixture_state_dict,
     nchw_to_nhwc,
     numpy_init,
 )
+from .test_float64_parity import coarse_logits, conf_ratio, dual_softmax_f32_budget
+
+
+def check_chained_conf(model: LoFTR, stage, co: Fixture, ref_conf: np.ndarray) -> None:
+    """Our confidence matrix, chained from our own final coarse features, against the reference's, entry by
+    entry in log space: |log conf - log ref| <= X = 4 max|s(ours) - s(ref)| + E(ours) + E(ref).
+
+    s(.) are the dual-softmax logits f0 . f1 / (C T) of either side's float32 features (ours: `stage`, the
+    reference's: `co`), computed in float64; the log-sum-exp is 1-Lipschitz, so logits within D of each other
+    move log conf by at most 4 D. E is each side's float32 budget for evaluating the dual softmax from its
+    features (`dual_softmax_f32_budget`: (sqrt(C) + 3) u |f0|.|f1| / (C T) per logit, u = 2^-24). Nothing is
+    fitted to a CPU: X follows from the features and u (3.5e-3 here), and entries flushed to 0 below
+    float32's smallest normal pass. The same X rejects, by more than 10 X (asserted): a temperature 0.1 % off,
+    one 1/sqrt(C) feature scaling missing, a one-sided softmax and the transposed matrix (image roles
+    swapped). Feature errors are the feature checks' to catch."""
+    from onepose_jax.nets.coarse_head import confidence
+    from onepose_jax.ops.matching import similarity
+
+    t = model.config.match_coarse.temperature
+    f0, f1 = np.asarray(stage.feat_c0)[0], np.asarray(stage.feat_c1)[0]
+    r0, r1 = co["loftr_coarse#0.0"][0], co["loftr_coarse#0.1"][0]
+    (so, _), (sr, _) = coarse_logits(f0, f1, t), coarse_logits(r0, r1, t)
+    x = 4 * float(np.abs(so - sr).max()) + dual_softmax_f32_budget(f0, f1, t) + dual_softmax_f32_budget(r0, r1, t)
+    conf, ref = np.asarray(stage.conf_matrix)[0], ref_conf[0]
+    ratio = conf_ratio(conf, ref, x)
+    d = np.abs(conf.astype(np.float64) - ref).max()
+    assert ratio <= 1, f"conf off by up to {d:.3g}: an entry's |log conf - log ref| is {ratio:.3g} x the bound {x:.3g}"
+
+    a0, a1 = jnp.asarray(f0)[None], jnp.asarray(f1)[None]
+    bugs = {"temperature 0.1 % off": confidence(a0, a1, t * 1.001)[0],
+            "a 1/sqrt(C) scaling missing": confidence(a0 * np.sqrt(f0.shape[-1]), a1, t)[0],
+            "one-sided softmax": jax.nn.softmax(similarity(a0, a1, t), axis=-1)[0]}
+    if conf.shape[0] == conf.shape[1]:
+        bugs["transposed (image roles swapped)"] = conf.T
+    print(f"\nconf: max|ours - ref| {d:.3g}, |log ours - log ref| <= {x:.3g} (4 x logit gap {np.abs(so - sr).max():.3g}"
+          f" + budgets): worst entry {ratio:.3f} x that, of those >= 1e-30 {conf_ratio(conf, ref, x, above=1e-30):.3f} x",
+          end="")
+    for label, bad in bugs.items():
+        r = conf_ratio(np.asarray(bad), ref, x)
+        print(f"; {label}: {r:.3g} x", end="")
+        assert r > 10, f"{label}: only {r:.3g} x the conf bound {x:.3g}, the check would miss it"
 
 
 def build(parity_dir, name: str) -> LoFTR:
@@ -78,8 +118,9 @@ def test_loftr_coarse_transformer_per_layer(parity_dir, loftr_run):
 
 
 def test_loftr_conf_matrix(parity_dir, loftr_run):
-    *_, (_, _, _, stage) = loftr_run
-    check_conf(stage.conf_matrix, Fixture(parity_dir / "loftr_small_match.npz")["data/conf_matrix"])
+    model, *_, (_, _, _, stage) = loftr_run
+    check_chained_conf(model, stage, Fixture(parity_dir / "loftr_small_coarse.npz"),
+                       Fixture(parity_dir / "loftr_small_match.npz")["data/conf_matrix"])
 
 
 @pytest.mark.parametrize("thr", [0.2, 0.0])
@@ -135,7 +176,7 @@ def test_sfm_coarse_transformer_and_conf(parity_dir, sfm_model):
     co = Fixture(parity_dir / "sfmloftr_small_coarse.npz")
     co.check("loftr_coarse#0.0", stage.feat_c0)
     co.check("loftr_coarse#0.1", stage.feat_c1)
-    check_conf(stage.conf_matrix, Fixture(parity_dir / "sfmloftr_small_match.npz")["data/conf_matrix"])
+    check_chained_conf(model, stage, co, Fixture(parity_dir / "sfmloftr_small_match.npz")["data/conf_matrix"])
 
 
 @pytest.mark.parametrize("thr", [0.2, 0.0])

@@ -16,10 +16,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
+from onepose_jax.eval.view_pairs import PairConfig
 from onepose_jax.nets.configs import LOFTR_SFM_TINY
 from onepose_jax.nets.loftr import LoFTR
 from onepose_jax.train.config import OptimConfig, TrainConfig
-from onepose_jax.train.loftr_data import LoftrPairs, PairConfig
+from onepose_jax.train.loftr_data import LoftrPairs
 from onepose_jax.train.loftr_task import LoftrTaskConfig, make_loftr_loss, sample_gt_matches
 from onepose_jax.train.loop import Task, train
 
@@ -27,7 +28,7 @@ SIZE = 64  # 8x8 coarse cells: tiny, but the GT, focal and fine paths are the re
 
 
 def _pairs(n: int, seed: int = 0) -> dict:
-    src = LoftrPairs((), PairConfig(size=SIZE, homography_prob=1.0, augment=None), seed=seed)
+    src = LoftrPairs((), PairConfig(size=SIZE, homography_prob=1.0), seed=seed, augment=None)
     return src.load(np.arange(n), np.zeros((n, 3), np.int64))
 
 
@@ -61,10 +62,22 @@ def test_loss_falls_on_a_fixed_batch(tmp_path):
     lines = [json.loads(s) for s in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     hist = [ln for ln in lines if "loss" in ln]
     assert [ln["step"] for ln in hist] == list(range(1, 31))
-    first, last = hist[0], hist[-1]
-    assert first["gt_per_pair"] > 10 and first["fine_per_pair"] == 16  # real supervision, all fine slots used
-    assert last["loss"] < 0.7 * first["loss"], (first, last)
-    assert last["loss_c"] < first["loss_c"] and last["loss_f"] < first["loss_f"]
+    assert hist[0]["gt_per_pair"] > 10 and hist[0]["fine_per_pair"] == 16  # real supervision, all fine slots used
+    # Robust statistics of the curve, not one step of one trajectory (the loss is noisy from step to step, and
+    # float32 rounding differs between instruction sets): the median of the first 3 steps against the median
+    # of the last 10. The fine loss falls fastest on an overfitted batch (0.4 -> 0.05 here); the coarse loss
+    # starts near the focal clamp (0.25 x -log 1e-6 = 3.45) and leaves it slowly, by ~0.3 in 30 steps. Each
+    # bound fails for a broken update (zero or wrong-sign gradients, an lr that never reaches the step, a loss
+    # term dropped from the gradient): those leave a curve flat or rising.
+    def fell(key):
+        first = float(np.median([h[key] for h in hist[:3]]))
+        last = float(np.median([h[key] for h in hist[-10:]]))
+        return first, last
+
+    (f0, f1), (c0, c1), (l0, l1) = fell("loss_f"), fell("loss_c"), fell("loss")
+    assert f1 < 0.5 * f0, (f0, f1)
+    assert c1 < c0 - 0.1, (c0, c1)
+    assert l1 < 0.9 * l0, (l0, l1)
 
 
 def _cli(workdir, *extra):
@@ -110,6 +123,18 @@ def test_cli_trains_resumes_and_exports(tmp_path):
 
 # ----------------------------------------------------------------------------------------- 4 devices
 
+# The 1- and 4-device runs are compared in float64. Their programs differ only in the order of reductions (the
+# cross-device all-reduce of loss and gradients, BatchNorm batch statistics over the sharded batch, XLA's
+# tiling of per-device shapes): reassociated sums, whose rounding is the unit roundoff u times the magnitudes
+# of the terms, propagated through the network. In float32 that reached 1.1e-5 of a leaf's largest gradient
+# here and 1.3e-5 on an AVX2-only CPU (~200 u32, u32 = 6e-8): instruction-set dependent, and too close to a
+# small bug for any fixed float32 tolerance. In float64 the same mechanism scales by u64 / u32 = 2^-29, to
+# ~2e-14 (measured: 2.5e-14 to 2.8e-14). The tolerance sqrt(eps64) = 1.5e-8 of the leaf's (or the loss's)
+# magnitude leaves a 5e5-fold margin above that whatever the instruction set, and sits 1e5-fold below what a
+# sharding bug does (a missing all-reduce, per-device BatchNorm statistics, a mean over the local instead of
+# the global batch, a shard loaded twice: relative errors of 1e-3 to 1; the test checks the last one).
+FOUR_DEVICE_RTOL = float(np.sqrt(np.finfo(np.float64).eps))
+
 
 def _value_and_grads(graphdef, loss_fn):
     @jax.jit
@@ -122,50 +147,78 @@ def _value_and_grads(graphdef, loss_fn):
     return value_and_grads
 
 
+def _as_float64(tree):
+    return jax.tree.map(lambda a: np.asarray(a, np.float64) if np.issubdtype(np.asarray(a).dtype, np.floating)
+                        else np.asarray(a), tree)
+
+
 def _four_device_script() -> dict:
     from onepose_jax.train import parallel
     from onepose_jax.train.step import split_model
 
-    jax.config.update("jax_default_matmul_precision", "highest")
+    from tests.nets._load import numpy_init  # seeded numpy weights: no per-shape init programs to compile
+
+    jax.config.update("jax_enable_x64", True)
     assert len(jax.devices()) == 4, jax.devices()
     cfg = LoftrTaskConfig(size=SIZE, num_fine=8)
     loss_fn = make_loftr_loss(cfg)
-    host = _pairs(4, seed=1)
+    host = _as_float64(_pairs(4, seed=1))
+    # the same shard loaded twice (what a wrong batch slice does): must be far outside the tolerance
+    dup = jax.tree.map(lambda a: np.concatenate([a[:3], a[:1]]), host)
+    model = numpy_init(LoFTR, LOFTR_SFM_TINY)
+    model.train()
+    graphdef, params, rest = split_model(model)
+    params, rest = _as_float64(params), _as_float64(rest)
+    value_and_grads = _value_and_grads(graphdef, loss_fn)  # one jit: "four_dup" reuses the 4-device program
     out = {}
-    for name, devs in (("one", jax.devices()[:1]), ("four", jax.devices())):
+    for name, devs, data in (("one", jax.devices()[:1], host), ("four", jax.devices(), host),
+                             ("four_dup", jax.devices(), dup)):
         mesh = parallel.make_mesh(devs)
-        model = LoFTR(LOFTR_SFM_TINY, rngs=nnx.Rngs(0))
-        model.train()
-        graphdef, params, rest = split_model(model)
-        params, rest = parallel.replicate((params, rest), mesh)
-        batch = parallel.put_batch(host, parallel.batch_sharding(mesh, batch_axis=0), global_batch=4, batch_axis=0)
-
-        (loss, terms), grads = _value_and_grads(graphdef, loss_fn)(params, rest, batch)
+        p, r = parallel.replicate((params, rest), mesh)
+        batch = parallel.put_batch(data, parallel.batch_sharding(mesh, batch_axis=0), global_batch=4, batch_axis=0)
+        (loss, terms), grads = value_and_grads(p, r, batch)
+        leaves = jax.tree.leaves(grads)
         out[name] = {"loss": float(loss), "terms": {k: float(v) for k, v in terms.items()},
-                     "grads": [np.asarray(g).ravel().tolist() for g in jax.tree.leaves(grads)],
+                     "grads": [np.asarray(g).ravel().tolist() for g in leaves],
+                     "dtypes": sorted({str(g.dtype) for g in leaves} | {str(loss.dtype)}),
                      "batch_devices": len(jax.tree.leaves(batch)[0].sharding.device_set)}
     return out
 
 
+def _worst_excess(ref: dict, other: dict) -> tuple[float, str]:
+    """Largest max|other - ref| / (FOUR_DEVICE_RTOL x magnitude) over the loss, each term and each gradient
+    leaf (magnitude: |loss|, |term|, the leaf's max |gradient|), and what it was."""
+    rows = [("loss", abs(other["loss"] - ref["loss"]), abs(ref["loss"]))]
+    rows += [(k, abs(other["terms"][k] - ref["terms"][k]), abs(ref["terms"][k])) for k in ref["terms"]]
+    for i, (a, b) in enumerate(zip(ref["grads"], other["grads"], strict=True)):
+        a, b = np.asarray(a), np.asarray(b)
+        rows.append((f"grad leaf {i}", float(np.abs(b - a).max()), float(np.abs(a).max())))
+    label, diff, scale = max(rows, key=lambda r: r[1] / (FOUR_DEVICE_RTOL * max(r[2], 1e-300)))
+    return diff / (FOUR_DEVICE_RTOL * max(scale, 1e-300)), f"{label}: max|diff| {diff:.3g}, magnitude {scale:.3g}"
+
+
 @pytest.mark.slow
 def test_four_devices_match_one_device():
+    """4 forced CPU devices give the 1-device loss, terms and gradients, in float64 to sqrt(eps64) relative (see
+    FOUR_DEVICE_RTOL: float64 keeps reduction-order rounding 5e5-fold below it on any instruction set); the
+    same program fed a batch with one shard duplicated is rejected by a factor of 1e8."""
     env = {**os.environ, "JAX_PLATFORMS": "cpu",
            "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()}
     proc = subprocess.run([sys.executable, __file__], env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     res = json.loads(proc.stdout.strip().splitlines()[-1])
-    one, four = res["one"], res["four"]
+    one, four, dup = res["one"], res["four"], res["four_dup"]
     assert one["batch_devices"] == 1 and four["batch_devices"] == 4
-    assert one["terms"]["gt_per_pair"] > 10
-    np.testing.assert_allclose(four["loss"], one["loss"], rtol=1e-5)
-    for k in one["terms"]:
-        np.testing.assert_allclose(four["terms"][k], one["terms"][k], rtol=1e-5, err_msg=k)
-    for a, b in zip(one["grads"], four["grads"], strict=True):
-        a, b = np.asarray(a), np.asarray(b)
-        # cross-device reductions in another order: float32 rounding relative to the leaf's scale
-        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * max(np.abs(a).max(), 1e-12))
+    assert one["dtypes"] == four["dtypes"] == ["float64"], (one["dtypes"], four["dtypes"])
+    assert one["terms"]["gt_per_pair"] > 10 and one["terms"]["fine_per_pair"] > 0
+    excess, where = _worst_excess(one, four)
+    print(f"\n4 vs 1 device (float64): worst {excess:.3g} x tolerance ({where})")
+    assert excess <= 1.0, where
+    excess, where = _worst_excess(one, dup)
+    print(f"4 devices, one shard loaded twice: worst {excess:.3g} x tolerance ({where})")
+    assert excess > 1e3, f"a duplicated shard is not detected: {where}"
 
 
 if __name__ == "__main__":
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))  # for tests.*
     print(json.dumps(_four_device_script()))
-

@@ -81,7 +81,7 @@ def test_supervision_3d_follows_the_reference_rules():
     assert not np.asarray(sup.matched)[140:].any() and not np.asarray(sup.matched)[~observed].any()
 
 
-def test_supervision_3d_drops_points_behind_the_camera_and_checks_shapes():
+def test_supervision_3d_drops_points_behind_the_camera_and_checks_shapes(unchecked):
     K = jnp.asarray([[50.0, 0, 32], [0, 50.0, 32], [0, 0, 1]])
     X = jnp.asarray([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]])
     sup = supervision_3d(X, K, jnp.eye(4), (64, 64))
@@ -113,14 +113,16 @@ def calibrated_loftr(capture, seed: int = 0) -> LoFTR:
     import cv2
     from onepose_jax.data.onepose import read_object
 
-    loftr = LoFTR(LOFTR_SFM_TINY, rngs=nnx.Rngs(seed))
+    from ..nets._load import numpy_init
+
+    loftr = numpy_init(LoFTR, LOFTR_SFM_TINY, seed)  # seeded numpy weights: no per-shape init programs to compile
     seq = read_object(capture).sequence(0)
     imgs = np.stack([cv2.resize(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE), (S, S)) for p in seq.image_paths])
-    for _, m in loftr.iter_modules():
+    for _, m in nnx.iter_modules(loftr):
         if isinstance(m, nnx.BatchNorm):
             m.momentum = 0.0  # one pass replaces the running statistics by the batch's
     loftr.train()
-    loftr.backbone(jnp.asarray(imgs[..., None] / 255.0, jnp.float32))
+    nnx.jit(lambda backbone, x: backbone(x))(loftr.backbone, jnp.asarray(imgs[..., None] / 255.0, jnp.float32))
     loftr.eval()
     return loftr
 
@@ -149,25 +151,52 @@ def test_samples_hold_a_padded_cloud_seen_by_the_query(capture):
 
 
 
+# The fixed-batch check. A broken update (zero or wrong-sign gradients, lr 0, an update that is not applied)
+# leaves both losses at their start or raises them; any working optimiser overfits two samples. Each loss is
+# judged by its best value over the second half of the run, not by the last step: the fine loss oscillates
+# near its minimum (by 10x from one step to the next), and how far the coarse loss falls depends on which GT
+# entries the untrained dual softmax leaves above the focal loss's clamp, which float32 rounding decides
+# (to 2.2 or to 5.2 from 6.7, with and without FMA).
+MATCHER_STEPS = 30
+FOCAL_CLAMP = 1e-6  # ops.losses.focal_loss clamps conf to [1e-6, 1 - 1e-6]
+# working runs reach 0.03 to 0.05 x their start; lr 1e-9 stays at 0.78 x (the GT subset varies), ascent 3.7 x
+FINE_FRACTION = 0.2
+
+
 def test_matcher_loss_falls_on_a_fixed_batch(capture, tmp_path):
+    """Coarse loss: falls by more than one GT entry's share of the clamped focal loss,
+    alpha (-log 1e-6) / (number of GT entries in the batch) (0.10 here; measured falls: 15 and 44 shares,
+    without and with FMA; lr 1e-9: 0.00, gradient ascent: -2). The entries below the clamp have no
+    gradient, so the coarse loss falls only by the share of those above it, which rounding decides: a
+    fraction of its start is no fair criterion. Fine loss: falls below FINE_FRACTION of its start."""
+    from onepose_jax.ops.losses import ONEPOSE_PLUS_FOCAL
+
+    from ..nets._load import numpy_init
+
     loftr = calibrated_loftr(capture)
     batch = MatcherSamples([capture], loftr, TASK).load(np.array([1, 12]), np.zeros((2, 3), np.int64))
-    model = OnePosePlusMatcher(MATCHER_TINY, rngs=nnx.Rngs(1))
+    model = numpy_init(OnePosePlusMatcher, MATCHER_TINY, seed=1)
     init_backbone_from(model, loftr)
     np.testing.assert_array_equal(np.asarray(model.backbone.conv1.kernel.get_value()),
                                   np.asarray(loftr.backbone.conv1.kernel.get_value()))
-    # a low lr: the untrained dual softmax is saturated (most GT entries sit below the 1e-6 clamp, without
-    # gradient), and larger steps sharpen it further before the coarse loss can fall (docs/training.md)
-    tcfg = TrainConfig(optim=OptimConfig(lr=7e-4, schedule="constant", clip_norm=0.5), batch_size=2, max_steps=40,
-                       workdir=str(tmp_path / "run"), log_every=1, ckpt_every=1000, progress=False,
-                       tensorboard=False, async_checkpointing=False)
+    # a low lr: the untrained dual softmax is saturated (GT entries below the 1e-6 clamp have no gradient),
+    # and larger steps sharpen it further before the coarse loss can fall (docs/training.md)
+    tcfg = TrainConfig(optim=OptimConfig(lr=7e-4, schedule="constant", clip_norm=0.5), batch_size=2,
+                       max_steps=MATCHER_STEPS, workdir=str(tmp_path / "run"), log_every=1, ckpt_every=1000,
+                       progress=False, tensorboard=False, async_checkpointing=False)
     train(model, Task(make_matcher_loss(TASK), FixedBatch(batch)), tcfg)
     hist = [json.loads(s) for s in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     hist = [h for h in hist if "loss" in h]
-    first, last = hist[0], hist[-1]
+    assert [h["step"] for h in hist] == list(range(1, MATCHER_STEPS + 1))
+    first, late = hist[0], hist[MATCHER_STEPS // 2:]
     assert first["gt_per_query"] > 10
-    assert last["loss"] < 0.88 * first["loss"], (first, last)
-    assert last["loss_c"] < first["loss_c"] - 0.5 and last["loss_f"] < 0.2 * first["loss_f"], (first, last)
+    share = ONEPOSE_PLUS_FOCAL.alpha * -np.log(FOCAL_CLAMP) / (len(batch["image"]) * first["gt_per_query"])
+    best_c, best_f = min(h["loss_c"] for h in late), min(h["loss_f"] for h in late)
+    print(f"\nloss_c {first['loss_c']:.4f} -> best of steps {late[0]['step']}-{MATCHER_STEPS} {best_c:.4f} "
+          f"(fall {(first['loss_c'] - best_c) / share:.2f} GT shares of {share:.4f}); loss_f {first['loss_f']:.4f} "
+          f"-> {best_f:.4f} ({best_f / first['loss_f']:.3f} x)")
+    assert best_c < first["loss_c"] - share, (first, late)
+    assert best_f < FINE_FRACTION * first["loss_f"], (first, late)
 
 
 @pytest.mark.slow
