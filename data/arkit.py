@@ -14,11 +14,12 @@ Lines that are empty or start with '#' are skipped.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
+from jaxtyping import Float
 from onepose_jax.data import onepose as op
 from onepose_jax.data.crop import ONEPOSE_CROP, crop_from_corners
 from onepose_jax.ops.geometry import project_points, quat_wxyz_to_matrix
@@ -29,7 +30,7 @@ ARKIT_TO_OPENCV = np.diag([1.0, -1.0, -1.0])
 BOX_RANGE = (-1000.0, 3000.0)
 
 
-def box_corners_from_extents(extents: np.ndarray) -> np.ndarray:
+def box_corners_from_extents(extents: Float[np.ndarray, " 3"] | Sequence[float]) -> Float[np.ndarray, "8 3"]:
     """Corners [8, 3] of the box ``±extents/2`` (object frame, m) in the reference's order.
 
     Order of ``parse_scanned_data.py:get_bbox3d``: y = -, -, -, -, +, +, +, +; within each half
@@ -45,7 +46,7 @@ def box_corners_from_extents(extents: np.ndarray) -> np.ndarray:
     return signs * e * 0.5
 
 
-def _rigid(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+def _rigid(R: Float[np.ndarray, "3 3"], t: Float[np.ndarray, " 3"] | Sequence[float]) -> Float[np.ndarray, "4 4"]:
     T = np.eye(4)
     T[:3, :3] = R
     T[:3, 3] = t
@@ -79,7 +80,7 @@ def read_arposes(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     T = []
     for (n, _), r in zip(_data_lines(path), rows, strict=True):
         try:
-            R = quat_wxyz_to_matrix(r[4:8])
+            R = quat_wxyz_to_matrix(np.asarray(r[4:8], np.float64))
         except ValueError as e:
             raise op.CaptureError(f"{path}:{n}: {e}") from None
         T.append(_rigid(R @ ARKIT_TO_OPENCV, r[1:4]))
@@ -100,7 +101,7 @@ def read_box_txt(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     if min(v[3:6]) <= 0:
         raise op.CaptureError(f"{path}:{n}: box extents must be positive, got {v[3:6]}")
     try:
-        R = quat_wxyz_to_matrix(v[6:10])
+        R = quat_wxyz_to_matrix(np.asarray(v[6:10], np.float64))
     except ValueError as e:
         raise op.CaptureError(f"{path}:{n}: {e}") from None
     return _rigid(R, v[0:3]), np.array(v[3:6])

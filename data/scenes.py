@@ -287,9 +287,11 @@ def _tone(x: np.ndarray, deg: Degradation) -> np.ndarray:
     return x
 
 
-def apply_degradation(image: np.ndarray, deg: Degradation, rng: np.random.Generator,
+def apply_degradation(image: np.ndarray, deg: Degradation, rng: np.random.Generator | None,
                       pixel_scale: float = 1.0) -> np.ndarray:
     """Degrade a uint8 [H,W,3] image; blur lengths are multiplied by ``pixel_scale`` (crop / full pixels).
+
+    ``rng`` draws the noise; it may be None when ``deg`` adds none (``noise_sigma <= 0``).
 
     Order: Gaussian blur, motion blur, gain, clip, gamma, noise (8-bit levels), rounding. Without blur the
     tone curve depends on the 8-bit input alone, so it is evaluated on the 256 levels and looked up (the

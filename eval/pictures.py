@@ -14,6 +14,7 @@ from collections.abc import Callable, Mapping, Sequence
 
 import cv2
 import numpy as np
+from jaxtyping import Bool, Float, Real
 from matplotlib import colormaps
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
@@ -128,8 +129,8 @@ def draw_matches_2d2d(
     image1: np.ndarray,
     kpts0: np.ndarray,
     kpts1: np.ndarray,
-    confidence: np.ndarray | None = None,
-    correct: np.ndarray | None = None,
+    confidence: Float[np.ndarray, " M"] | Sequence[float] | None = None,
+    correct: Bool[np.ndarray, " M"] | Sequence[bool] | None = None,
 ) -> np.ndarray:
     """Two images side by side (image1 to the right) with a line per match kpts0[i] <-> kpts1[i] ([M, 2] px).
 
@@ -265,7 +266,9 @@ def plot_success_curves(
     _save_figure(fig, path, dpi)
 
 
-def cm_degree_curve(frames: Sequence[R.FrameResult], thresholds: Sequence[float]) -> np.ndarray:
+def cm_degree_curve(
+    frames: Sequence[R.FrameResult], thresholds: Real[np.ndarray, " T"] | Sequence[float]
+) -> Float[np.ndarray, " T"]:
     """k cm-k deg success rate at each k [T], mean over objects of the per-object rates (SPEC.md 4)."""
     per_obj: dict[str, list[float]] = {}
     for fr in frames:

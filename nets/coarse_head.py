@@ -9,6 +9,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, Float
 from onepose_jax.nets.configs import CoarseMatchingConfig
 from onepose_jax.ops.matching import dual_softmax, extract_matches, mutual_nearest, similarity
 
@@ -29,11 +30,14 @@ def confidence(feat0, feat1, temperature: float, mask0=None, mask1=None):
     return dual_softmax(similarity(feat0, feat1, temperature), mask0, mask1)
 
 
-def select_matches(conf, cfg: CoarseMatchingConfig, eligible0, eligible1, thr: float | None = None) -> MatchIds:
+def select_matches(
+    conf, cfg: CoarseMatchingConfig, eligible0, eligible1, thr: float | Float[Array, ""] | None = None
+) -> MatchIds:
     """Threshold, eligibility (border / padding) and mutual nearest neighbours, then fixed-size extraction.
 
     Args: conf [B, L, S]; eligible0 bool [B, L] or None, eligible1 bool [B, S] or None (rows / columns that may
-    match: border mask and padding); thr overrides cfg.thr (a static Python float).
+    match: border mask and padding); thr overrides cfg.thr (a Python float, or a scalar array so that one
+    compiled forward serves every threshold).
     """
     thr = cfg.thr if thr is None else thr
     mask = mutual_nearest(conf, thr, eligible0, eligible1)

@@ -13,6 +13,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 from flax import nnx
+from jaxtyping import Array, Float
 from onepose_jax.nets.backbone import ResNetFPN
 from onepose_jax.nets.coarse_head import cell_corners as _cell_corners
 from onepose_jax.nets.coarse_head import check_scale, confidence, select_matches
@@ -189,7 +190,8 @@ class LoFTR(nnx.Module):
         return CoarseStage(feat0, feat1, conf)
 
     def match_coarse(
-        self, conf_matrix, feats: BackboneFeatures, *, scale0_xy=None, scale1_xy=None, thr: float | None = None
+        self, conf_matrix, feats: BackboneFeatures, *, scale0_xy=None, scale1_xy=None,
+        thr: float | Float[Array, ""] | None = None,
     ) -> CoarseMatches:
         """Threshold + border (all four sides of both images) + mutual NN on conf_matrix [B, L0, L1].
 
@@ -232,7 +234,7 @@ class LoFTR(nnx.Module):
 
     # -- modes ---------------------------------------------------------------------------------------------
     def match_coarse_only(
-        self, image0, image1, *, scale0_xy=None, scale1_xy=None, thr: float | None = None
+        self, image0, image1, *, scale0_xy=None, scale1_xy=None, thr: float | Float[Array, ""] | None = None
     ) -> CoarseMatches:
         """SfM coarse matching mode (SPEC 2.2): no fine stage; mkpts_f would equal mkpts_c."""
         self.check_pair(image0, image1, scale0_xy, scale1_xy)
@@ -240,7 +242,9 @@ class LoFTR(nnx.Module):
         stage = self.coarse(feats)
         return self.match_coarse(stage.conf_matrix, feats, scale0_xy=scale0_xy, scale1_xy=scale1_xy, thr=thr)
 
-    def __call__(self, image0, image1, *, scale0_xy=None, scale1_xy=None, thr: float | None = None) -> LoFTRMatches:
+    def __call__(
+        self, image0, image1, *, scale0_xy=None, scale1_xy=None, thr: float | Float[Array, ""] | None = None
+    ) -> LoFTRMatches:
         """Full LoFTR matching of image0 [B, H0, W0, 1] with image1 [B, H1, W1, 1]; see LoFTRMatches."""
         self.check_pair(image0, image1, scale0_xy, scale1_xy)
         feats = self.features(image0, image1)

@@ -13,6 +13,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 from flax import nnx
+from jaxtyping import Array, Float
 from onepose_jax.nets.backbone import ResNetFPN
 from onepose_jax.nets.coarse_head import cell_corners, check_scale, confidence, select_matches
 from onepose_jax.nets.configs import MatcherConfig
@@ -142,7 +143,9 @@ class OnePosePlusMatcher(nnx.Module):
         conf = confidence(desc3d, desc2d, self.config.match_coarse.temperature, valid3d, None)
         return MatcherCoarseStage(desc3d, desc2d, conf)
 
-    def match_coarse(self, conf_matrix, grid_hw: tuple[int, int], valid3d=None, thr: float | None = None):
+    def match_coarse(
+        self, conf_matrix, grid_hw: tuple[int, int], valid3d=None, thr: float | Float[Array, ""] | None = None
+    ):
         """Threshold, top/left-only border mask on the query grid (SPEC 10.4), padding mask, mutual NN."""
         cfg = self.config.match_coarse
         b = conf_matrix.shape[0]
@@ -166,7 +169,7 @@ class OnePosePlusMatcher(nnx.Module):
 
     def __call__(
         self, query_image, keypoints3d, desc3d_coarse, desc3d_fine, valid3d=None, query_scale_xy=None,
-        *, thr: float | None = None,
+        *, thr: float | Float[Array, ""] | None = None,
     ) -> MatcherOutput:
         """Match query_image against a (padded) point cloud; query_scale_xy [B, 2] maps network-input pixels
         to the original image as (x, y) factors (the reference's query_image_scale is (h, w): swap it)."""

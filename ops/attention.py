@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float
 
 
-def _check_qkv(q: Array, k: Array, v: Array) -> None:
+def _check_qkv(q: Array | np.ndarray, k: Array | np.ndarray, v: Array | np.ndarray) -> None:
     """Static shape checks shared by both attention kernels (raise ValueError naming the argument)."""
     if q.ndim < 3:
         raise ValueError(f"q must have shape [*B, L, H, D] (at least 3 dims), got {q.shape}")
@@ -27,13 +28,13 @@ def _check_qkv(q: Array, k: Array, v: Array) -> None:
         )
 
 
-def _check_mask(mask: Array | None, expected: tuple[int, ...], name: str) -> None:
+def _check_mask(mask: Array | np.ndarray | None, expected: tuple[int, ...], name: str) -> None:
     if mask is not None and tuple(mask.shape) != tuple(expected):
         raise ValueError(f"{name} must have shape {list(expected)} ([*B, length]), got {list(mask.shape)}")
 
 
 def masked_softmax(
-    x: Float[Array, "*shape"], mask: Bool[Array, "*shape"] | None, axis: int
+    x: Float[ArrayLike, "*shape"], mask: Bool[ArrayLike, "*#shape"] | None, axis: int
 ) -> Float[Array, "*shape"]:
     """Softmax over `axis` where entries with mask False are excluded (weight exactly 0).
 
@@ -53,11 +54,11 @@ def masked_softmax(
 
 
 def linear_attention(
-    q: Float[Array, "*B L H D"],
-    k: Float[Array, "*B S H D"],
-    v: Float[Array, "*B S H D"],
-    q_mask: Bool[Array, "*B L"] | None = None,
-    kv_mask: Bool[Array, "*B S"] | None = None,
+    q: Float[ArrayLike, "*B L H D"],
+    k: Float[ArrayLike, "*B S H D"],
+    v: Float[ArrayLike, "*B S H D"],
+    q_mask: Bool[ArrayLike, "*B L"] | None = None,
+    kv_mask: Bool[ArrayLike, "*B S"] | None = None,
     eps: float = 1e-6,
 ) -> Float[Array, "*B L H D"]:
     """Linear attention with the elu+1 feature map (Katharopoulos et al. 2020), as in LoFTR (SPEC 1.6).
@@ -89,11 +90,11 @@ def linear_attention(
 
 
 def full_attention(
-    q: Float[Array, "*B L H D"],
-    k: Float[Array, "*B S H D"],
-    v: Float[Array, "*B S H D"],
-    q_mask: Bool[Array, "*B L"] | None = None,
-    kv_mask: Bool[Array, "*B S"] | None = None,
+    q: Float[ArrayLike, "*B L H D"],
+    k: Float[ArrayLike, "*B S H D"],
+    v: Float[ArrayLike, "*B S H D"],
+    q_mask: Bool[ArrayLike, "*B L"] | None = None,
+    kv_mask: Bool[ArrayLike, "*B S"] | None = None,
 ) -> Float[Array, "*B L H D"]:
     """Scaled dot-product attention softmax(Q K^T / sqrt(D)) V per head (LoFTR's FullAttention).
 

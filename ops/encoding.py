@@ -7,7 +7,7 @@ import math
 
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, ArrayLike, Bool, Float
 
 
 def sine_position_encoding(
@@ -47,14 +47,15 @@ def sine_position_encoding(
 
 
 def normalize_keypoints_3d(
-    kpts: Float[Array, "B N 3"], valid: Bool[Array, "B N"] | None = None
-) -> Float[Array, "B N 3"]:
+    kpts: Float[ArrayLike, "B N 3"], valid: Bool[ArrayLike, "B N"] | None = None
+) -> Float[Array | np.ndarray, "B N 3"]:
     """Centre each element's 3D points and scale by 0.6 x the largest box extent of element 0 (SPEC 1.5).
 
     Reference quirk (10.3): the extent of batch element 0 scales every element; the centre is each
     element's own mean. With `valid` `[B, N]` (True = real point), padded points are excluded from the mean
     and the extent, so padding never changes the result for real points. Returns `[B, N, 3]` (padded points
-    are normalised with the same centre/scale; mask them downstream).
+    are normalised with the same centre/scale; mask them downstream), a numpy array for numpy kpts
+    without valid.
     """
     if kpts.ndim != 3 or kpts.shape[-1] != 3:
         raise ValueError(f"kpts must have shape [B, N, 3], got {list(kpts.shape)}")
@@ -75,7 +76,7 @@ def normalize_keypoints_3d(
     return (kpts - center[:, None, :]) / scale
 
 
-def instance_norm_channels(x: Float[Array, "*B C"], eps: float = 1e-5) -> Float[Array, "*B C"]:
+def instance_norm_channels(x: Float[ArrayLike, "*B C"], eps: float = 1e-5) -> Float[Array, "*B C"]:
     """Normalise each point over its channels (mean, biased variance, no affine).
 
     This is what the reference's `nn.InstanceNorm1d(C)` does to a `[B, N, C]` tensor (SPEC 1.5, quirk 10.2):

@@ -12,7 +12,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, ArrayLike, Float, Int
 
 
 def _check_window(window: int, stride: int) -> None:
@@ -24,7 +24,7 @@ def _check_window(window: int, stride: int) -> None:
         raise ValueError(f"stride must be a positive int, got {stride!r}")
 
 
-def _check_fine_map(feat: Array, stride: int, batched: bool) -> None:
+def _check_fine_map(feat: Array | np.ndarray, stride: int, batched: bool) -> None:
     if batched and feat.ndim < 3:
         raise ValueError(f"feat must have shape [*B, H, W, C] (at least 3 dims), got {list(feat.shape)}")
     if not batched and feat.ndim != 3:
@@ -39,12 +39,12 @@ def _check_fine_map(feat: Array, stride: int, batched: bool) -> None:
         )
 
 
-def _pad_hw(feat: Array, pad: int) -> Array:
+def _pad_hw(feat: Array | np.ndarray, pad: int) -> Array:
     widths = [(0, 0)] * (feat.ndim - 3) + [(pad, pad), (pad, pad), (0, 0)]
     return jnp.pad(feat, widths)
 
 
-def unfold_windows(feat: Float[Array, "*B H W C"], window: int, stride: int) -> Float[Array, "*B L WW C"]:
+def unfold_windows(feat: Float[ArrayLike, "*B H W C"], window: int, stride: int) -> Float[Array, "*B L WW C"]:
     """All `window x window` windows of a fine map, one per coarse cell (torch `F.unfold` layout).
 
     Args: feat `[*B, H, W, C]` fine map (NHWC), H and W multiples of stride; window odd; stride fine pixels
@@ -64,7 +64,7 @@ def unfold_windows(feat: Float[Array, "*B H W C"], window: int, stride: int) -> 
 
 
 def gather_windows(
-    feat: Float[Array, "H W C"], cell_ids: Int[Array, " M"], grid_w: int, window: int, stride: int
+    feat: Float[ArrayLike, "H W C"], cell_ids: Int[ArrayLike, " M"], grid_w: int, window: int, stride: int
 ) -> Float[Array, "M WW C"]:
     """The windows of selected coarse cells only, equal to `unfold_windows(feat, ...)[cell_ids]`.
 
@@ -102,7 +102,9 @@ def _normalized_grid(n: int) -> np.ndarray:
     return ((i / np.float32(n - 1)) - np.float32(0.5)) * np.float32(2)
 
 
-def spatial_expectation(heatmap: Float[Array, "M Hh Ww"]) -> tuple[Float[Array, "M 2"], Float[Array, " M"]]:
+def spatial_expectation(
+    heatmap: Float[ArrayLike, "M Hh Ww"],
+) -> tuple[Float[Array, "M 2"], Float[Array, " M"]]:
     """Expected (x, y) of normalised heatmaps on the grid linspace(-1, 1) and the summed std (SPEC 1.8).
 
     kornia's `spatial_expectation2d(normalized=True)`: x along columns, y along rows. The std is
@@ -126,7 +128,9 @@ def spatial_expectation(heatmap: Float[Array, "M Hh Ww"]) -> tuple[Float[Array, 
     return coords, std
 
 
-def fine_expectation(feat_ref: Float[Array, "M C"], feat_win: Float[Array, "M WW C"]) -> Float[Array, "M 3"]:
+def fine_expectation(
+    feat_ref: Float[ArrayLike, "M C"], feat_win: Float[ArrayLike, "M WW C"]
+) -> Float[Array, "M 3"]:
     """Sub-pixel offset of each match: expectation of softmax(ref . window / sqrt(C)) (SPEC 1.8).
 
     Args: feat_ref `[M, C]` the reference token (3D point token, or the centre token WW // 2 of image0's

@@ -37,6 +37,11 @@ def _as(xp, x):
     return np.asarray(x, np.float64) if xp is np else jnp.asarray(x)
 
 
+def _out(xp, x):
+    """numpy results as arrays (0-d for one value, not numpy scalars), so they match the annotations."""
+    return np.asarray(x) if xp is np else x
+
+
 def _quiet(xp):
     """numpy: silence divide/invalid warnings (masked values are computed and then discarded, as in JAX)."""
     return np.errstate(divide="ignore", invalid="ignore") if xp is np else contextlib.nullcontext()
@@ -294,19 +299,20 @@ def points_visible(
 
 
 def rotation_error_deg(
-    R_pred: Float[AnyArray, "*b 3 3"], R_gt: Float[AnyArray, "*b 3 3"]
+    R_pred: Float[AnyArray, "*bp 3 3"], R_gt: Float[AnyArray, "*bg 3 3"]
 ) -> Float[AnyArray, "*b"]:
     """Geodesic angle in degrees between two rotations, the reference's metric (SPEC 4).
 
     `deg(arccos((min(trace(R_pred R_gt^T), 3) - 1) / 2))`; the cosine is also clipped at -1 (the reference
     does not), so a rounding excursion of the trace below -1 gives 180 instead of NaN. A metric, not a loss:
     the gradient is infinite at zero error. Also the relative rotation angle of two poses (pair selection).
+    The batch dimensions of the two broadcast against each other (`*b` is their broadcast).
     """
     xp = _xp(R_pred, R_gt)
     R_pred, R_gt = _as(xp, R_pred), _as(xp, R_gt)
     tr = xp.einsum("...ij,...ij->...", R_pred, R_gt)  # trace(R_pred @ R_gt^T)
     cos = xp.clip((xp.minimum(tr, 3.0) - 1.0) / 2.0, -1.0, None)
-    return xp.degrees(xp.arccos(cos))
+    return _out(xp, xp.degrees(xp.arccos(cos)))
 
 
 def translation_error(t_pred: Float[AnyArray, "*b 3"], t_gt: Float[AnyArray, "*b 3"]) -> Float[AnyArray, "*b"]:
@@ -315,7 +321,7 @@ def translation_error(t_pred: Float[AnyArray, "*b 3"], t_gt: Float[AnyArray, "*b
     t_pred, t_gt = _as(xp, t_pred), _as(xp, t_gt)
     _check_last(t_pred, 3, "t_pred", "a translation")
     _check_last(t_gt, 3, "t_gt", "a translation")
-    return xp.linalg.norm(t_pred - t_gt, axis=-1)
+    return _out(xp, xp.linalg.norm(t_pred - t_gt, axis=-1))
 
 
 def pose_errors(
@@ -335,30 +341,28 @@ def pose_errors(
 # ---------------------------------------------------------------------------------- rigidity checks
 
 
-def is_rigid(
-    T: Float[AnyArray, "*b 4 4"], tol: float = 1e-4
-) -> Bool[AnyArray, "*b"]:
-    """Whether `T` `[..., 4, 4]` is a proper rigid transform: finite, `R^T R = I`, `det R = +1`, last row `0 0 0 1`.
+def is_rigid(T: object, tol: float = 1e-4) -> Bool[AnyArray, ...]:
+    """Whether `T` (any array-like; a transform is `[..., 4, 4]`) is a proper rigid transform: finite, `R^T R = I`, `det R = +1`, last row `0 0 0 1`.
 
     Each condition is checked entry-wise to within `tol`. numpy input (or nested lists) gives a numpy bool
-    (array for batched input), a JAX array gives a JAX bool array, so the check also runs under `jit`. A
+    array (0-d for one transform), a JAX array gives a JAX bool array, so the check also runs under `jit`. A
     wrong trailing shape is False, not an error, so data readers can report the file themselves.
     """
     xp = _xp(T)
     T = xp.asarray(T)
     if T.ndim < 2 or T.shape[-2:] != (4, 4):
-        return xp.zeros(T.shape[:-2] if T.ndim >= 2 else (), bool)
+        return _out(xp, xp.zeros(T.shape[:-2] if T.ndim >= 2 else (), bool))
     finite = xp.all(xp.isfinite(T), axis=(-2, -1))
     Ts = xp.where(finite[..., None, None], T, xp.eye(4, dtype=T.dtype))  # keep det/products NaN-free
     R = Ts[..., :3, :3]
     ortho = xp.max(xp.abs(xp.swapaxes(R, -1, -2) @ R - xp.eye(3, dtype=T.dtype)), axis=(-2, -1)) <= tol
     proper = xp.abs(xp.linalg.det(R) - 1.0) <= tol
     bottom = xp.max(xp.abs(Ts[..., 3, :] - xp.asarray([0.0, 0.0, 0.0, 1.0], T.dtype)), axis=-1) <= tol
-    return finite & ortho & proper & bottom
+    return _out(xp, finite & ortho & proper & bottom)
 
 
 def assert_rigid(
-    T: Float[np.ndarray, "r 4"], *, tol: float = 1e-4, name: str = "pose", error: type[ValueError] = ValueError,
+    T: object, *, tol: float = 1e-4, name: str = "pose", error: type[ValueError] = ValueError,
     allow_3x4: bool = False,
 ) -> Float[np.ndarray, "4 4"]:
     """Return `T` as a float64 numpy `[4, 4]` array or raise `error` naming `name` and what is wrong with it.

@@ -11,7 +11,8 @@ from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float, Shaped
 
 CONF_CLAMP = 1e-6  # SPEC 3: conf clamped to [1e-6, 1 - 1e-6] before the logs
 
@@ -45,17 +46,17 @@ def _masked_mean(x: Array, mask: Array) -> Array:
 
 
 def focal_loss(
-    conf: Float[Array, "*b L0 L1"],
-    conf_gt: Array,
+    conf: Float[ArrayLike, "*b L0 L1"],
+    conf_gt: Shaped[ArrayLike, "*b L0 L1"],
     *,
-    alpha: float = 0.5,
+    alpha: float | Float[ArrayLike, ""] = 0.5,
     gamma: float = 2.0,
     pos_weight: float = 1.0,
     neg_weight: float = 1.0,
     neg_alpha: float | None = None,
-    valid0: Bool[Array, "*b L0"] | None = None,
-    valid1: Bool[Array, "*b L1"] | None = None,
-    weight: Float[Array, "*b L0 L1"] | None = None,
+    valid0: Bool[ArrayLike, "*b L0"] | None = None,
+    valid1: Bool[ArrayLike, "*b L1"] | None = None,
+    weight: Float[ArrayLike, "*b L0 L1"] | None = None,
 ) -> Float[Array, ""]:
     """Focal loss of a confidence matrix against 0/1 ground truth (SPEC 3), pooled over all leading dims.
 
@@ -115,7 +116,12 @@ def focal_loss(
     return pos_weight * _masked_mean(loss_pos, pos) + neg_weight * _masked_mean(loss_neg, neg)
 
 
-def _fine_inputs(expec_f: Array, expec_f_gt: Array, valid: Array | None, min_cols: int) -> tuple:
+def _fine_inputs(
+    expec_f: Array | np.ndarray,
+    expec_f_gt: Array | np.ndarray,
+    valid: Array | np.ndarray | None,
+    min_cols: int,
+) -> tuple:
     expec_f, expec_f_gt = jnp.asarray(expec_f), jnp.asarray(expec_f_gt)
     if expec_f_gt.ndim != 2 or expec_f_gt.shape[-1] != 2:
         raise ValueError(
@@ -142,9 +148,9 @@ def _correct_mask(expec_f_gt: Array, valid: Array, correct_thr: float) -> Array:
 
 
 def fine_l2_loss(
-    expec_f: Float[Array, "M C"],
-    expec_f_gt: Float[Array, "M 2"],
-    valid: Bool[Array, " M"] | None = None,
+    expec_f: Float[ArrayLike, "M C"],
+    expec_f_gt: Float[ArrayLike, "M 2"],
+    valid: Bool[ArrayLike, " M"] | None = None,
     *,
     correct_thr: float = 1.0,
 ) -> Float[Array, ""]:
@@ -161,9 +167,9 @@ def fine_l2_loss(
 
 
 def fine_l2_with_std_loss(
-    expec_f: Float[Array, "M 3"],
-    expec_f_gt: Float[Array, "M 2"],
-    valid: Bool[Array, " M"] | None = None,
+    expec_f: Float[ArrayLike, "M 3"],
+    expec_f_gt: Float[ArrayLike, "M 2"],
+    valid: Bool[ArrayLike, " M"] | None = None,
     *,
     correct_thr: float = 1.0,
 ) -> Float[Array, ""]:

@@ -11,22 +11,22 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from onepose_jax.ops.attention import masked_softmax
 
 
-def _check_matrix(x: Array, name: str) -> None:
+def _check_matrix(x: Array | np.ndarray, name: str) -> None:
     if x.ndim < 2:
         raise ValueError(f"{name} must have shape [*B, L, S] (at least 2 dims), got {list(x.shape)}")
 
 
-def _check_side_mask(mask: Array | None, expected: tuple[int, ...], name: str) -> None:
+def _check_side_mask(mask: Array | np.ndarray | None, expected: tuple[int, ...], name: str) -> None:
     if mask is not None and tuple(mask.shape) != tuple(expected):
         raise ValueError(f"{name} must have shape {list(expected)}, got {list(mask.shape)}")
 
 
 def similarity(
-    feat0: Float[Array, "*B L C"], feat1: Float[Array, "*B S C"], temperature: float
+    feat0: Float[ArrayLike, "*B L C"], feat1: Float[ArrayLike, "*B S C"], temperature: float
 ) -> Float[Array, "*B L S"]:
     """Scaled dot products `(f0 / sqrt(C)) . (f1 / sqrt(C)) / temperature` (SPEC 1.7).
 
@@ -49,9 +49,9 @@ def similarity(
 
 
 def dual_softmax(
-    sim: Float[Array, "*B L S"],
-    mask0: Bool[Array, "*B L"] | None = None,
-    mask1: Bool[Array, "*B S"] | None = None,
+    sim: Float[ArrayLike, "*B L S"],
+    mask0: Bool[ArrayLike, "*B L"] | None = None,
+    mask1: Bool[ArrayLike, "*B S"] | None = None,
 ) -> Float[Array, "*B L S"]:
     """Dual-softmax confidence `softmax(sim, axis L) * softmax(sim, axis S)` (SPEC 1.7, quirk 10.6).
 
@@ -90,17 +90,18 @@ def border_mask(h: int, w: int, border: int, *, top_left_only: bool = False) -> 
 
 
 def mutual_nearest(
-    conf: Float[Array, "*B L S"],
-    thr: float | Float[Array, ""],
-    valid0: Bool[Array, "*B L"] | None = None,
-    valid1: Bool[Array, "*B S"] | None = None,
-) -> Bool[Array, "*B L S"]:
+    conf: Float[ArrayLike, "*B L S"],
+    thr: float | Float[ArrayLike, ""],
+    valid0: Bool[ArrayLike, "*B L"] | None = None,
+    valid1: Bool[ArrayLike, "*B S"] | None = None,
+) -> Bool[Array | np.ndarray, "*B L S"]:
     """Threshold, side masks and mutual-nearest-neighbour test on a confidence matrix (SPEC 1.7).
 
     `conf > thr` (strict) and valid0 (rows) and valid1 (columns) and `conf` equal to both its row maximum
     and its column maximum. The maxima are taken over the full matrix, masked entries included, as the
     reference does (it border-masks the boolean mask, not the confidences). Args: conf `[*B, L, S]`; thr a
-    scalar; valid0 `[*B, L]`, valid1 `[*B, S]` bool. Returns the match mask `[*B, L, S]`.
+    scalar; valid0 `[*B, L]`, valid1 `[*B, S]` bool. Returns the match mask `[*B, L, S]`
+    (numpy when conf and the masks are numpy).
     """
     _check_matrix(conf, "conf")
     _check_side_mask(valid0, conf.shape[:-1], "valid0")
@@ -129,7 +130,7 @@ class Matches(NamedTuple):
     num: Int[Array, ""]
 
 
-def extract_matches(mask: Bool[Array, "L S"], conf: Float[Array, "L S"], max_matches: int) -> Matches:
+def extract_matches(mask: Bool[ArrayLike, "L S"], conf: Float[ArrayLike, "L S"], max_matches: int) -> Matches:
     """Turn a match mask into `max_matches` fixed-size (i, j, conf) rows, ordered like `torch.where`.
 
     One element (vmap for batches). As the reference, each row with any True entry gives one match at its

@@ -10,10 +10,11 @@ as (x, y) = (column, row) in pixels of the input image of size `image_hw = (H_im
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
 
 
-def _check_inputs(feat: Array, pts: Array, image_hw: tuple[int, int]) -> None:
+def _check_inputs(feat: Array | np.ndarray, pts: Array | np.ndarray, image_hw: tuple[int, int]) -> None:
     if feat.ndim != 3:
         raise ValueError(
             f"feat must have shape [h, w, C] (one map; vmap for batches), got {list(feat.shape)}"
@@ -24,7 +25,9 @@ def _check_inputs(feat: Array, pts: Array, image_hw: tuple[int, int]) -> None:
         raise ValueError(f"image_hw must be (H_img, W_img) with both >= 2 pixels, got {tuple(image_hw)}")
 
 
-def _source_coords(pts: Array, image_hw: tuple[int, int], h: int, w: int, dtype) -> tuple[Array, Array]:
+def _source_coords(
+    pts: Array | np.ndarray, image_hw: tuple[int, int], h: int, w: int, dtype
+) -> tuple[Array, Array]:
     """Map pixel keypoints to continuous map coordinates with the reference's float32 operations."""
     img_h, img_w = (int(s) for s in image_hw)
     p = pts.astype(dtype)
@@ -47,7 +50,7 @@ def _source_coords(pts: Array, image_hw: tuple[int, int], h: int, w: int, dtype)
     return ix, iy
 
 
-def _read(feat: Array, iy: Array, ix: Array) -> Array:
+def _read(feat: Array | np.ndarray, iy: Array, ix: Array) -> Array:
     """feat[iy, ix] for integer coordinates, zeros where they fall outside the map (zero padding)."""
     h, w = feat.shape[0], feat.shape[1]
     inside = (ix >= 0) & (ix <= w - 1) & (iy >= 0) & (iy <= h - 1)
@@ -57,7 +60,7 @@ def _read(feat: Array, iy: Array, ix: Array) -> Array:
 
 
 def sample_nearest(
-    feat: Float[Array, "h w C"], pts: Float[Array, "M 2"], image_hw: tuple[int, int]
+    feat: Float[ArrayLike, "h w C"], pts: Float[ArrayLike, "M 2"], image_hw: tuple[int, int]
 ) -> Float[Array, "M C"]:
     """Nearest-cell features: `grid_sample(mode='nearest', align_corners=True)` (quirk 10.8).
 
@@ -74,7 +77,7 @@ def sample_nearest(
 
 
 def sample_bilinear(
-    feat: Float[Array, "h w C"], pts: Float[Array, "M 2"], image_hw: tuple[int, int]
+    feat: Float[ArrayLike, "h w C"], pts: Float[ArrayLike, "M 2"], image_hw: tuple[int, int]
 ) -> Float[Array, "M C"]:
     """Bilinear features: `grid_sample(mode='bilinear', align_corners=True)`, zero padding.
 

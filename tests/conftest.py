@@ -14,6 +14,23 @@ REPO = Path(__file__).resolve().parents[1]
 PARITY_DIR = Path(os.environ.get("ONEPOSE_PARITY_DIR", REPO.parent / "shared" / "parity"))
 
 
+@pytest.fixture
+def unchecked():
+    """Runtime shape checks off for one test (pyproject's `--jaxtyping-packages` turns them on for the suite).
+
+    For tests of our own ValueError messages, which are what a caller without the checker gets: with it on,
+    jaxtyping's TypeCheckError comes first. tests/ops/test_typecheck.py proves the checker is on otherwise.
+    """
+    import jaxtyping
+
+    previous = jaxtyping.config.jaxtyping_disable
+    jaxtyping.config.update("jaxtyping_disable", True)
+    try:
+        yield
+    finally:
+        jaxtyping.config.update("jaxtyping_disable", previous)
+
+
 @pytest.fixture(scope="session")
 def parity_dir() -> Path:
     """Folder of the torch reference's golden outputs; tests that need it skip only where it is absent."""

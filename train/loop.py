@@ -15,7 +15,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import jax
 import jax.numpy as jnp
@@ -34,6 +34,7 @@ from onepose_jax.train.step import LossFn, make_train_step, merge_model, split_m
 _COSMETIC = ("progress", "tensorboard", "async_checkpointing", "prefetch", "log_every")
 
 
+@runtime_checkable  # Task.data is annotated with it, and the test run checks annotations (isinstance)
 class DataSource(Protocol):
     """Random-access training examples.
 

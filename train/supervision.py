@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 from onepose_jax.ops.geometry import grid_index, invert, relative_pose, warp_with_depth
 
@@ -82,12 +83,12 @@ def _nearest_cell(w_kpts: Array, stride: int, hw_c: tuple[int, int]) -> tuple[Ar
 
 
 def coarse_supervision(
-    depth0: Float[Array, "H0 W0"],
-    depth1: Float[Array, "H1 W1"],
-    K0: Float[Array, "3 3"],
-    K1: Float[Array, "3 3"],
-    T_cam0_obj: Float[Array, "4 4"],
-    T_cam1_obj: Float[Array, "4 4"],
+    depth0: Float[Array | np.ndarray, "H0 W0"],
+    depth1: Float[Array | np.ndarray, "H1 W1"],
+    K0: Float[Array | np.ndarray, "3 3"],
+    K1: Float[Array | np.ndarray, "3 3"],
+    T_cam0_obj: Float[Array | np.ndarray, "4 4"],
+    T_cam1_obj: Float[Array | np.ndarray, "4 4"],
     *,
     image_hw0: tuple[int, int] | None = None,
     image_hw1: tuple[int, int] | None = None,

@@ -216,14 +216,15 @@ def test_reference_crop_is_black_outside_the_box_band(tmp_path, renderer):
 
 def test_look_at_centres_the_target():
     from onepose_jax.data.scenes import look_at
-    from onepose_jax.data.synth import full_intrinsics, project
+    from onepose_jax.data.synth import full_intrinsics
+    from onepose_jax.ops.geometry import project_points
 
     K = full_intrinsics(TINY)
     rng = np.random.default_rng(1)
     for _ in range(5):
         target = rng.normal(0, 0.05, 3)
         T = look_at(rng.normal(0, 0.5, 3) + [0, 0, 0.6], target, roll=rng.uniform(-1, 1))
-        np.testing.assert_allclose(project(K, T, target[None])[0], K[:2, 2], atol=1e-9)
+        np.testing.assert_allclose(project_points(K, T, target[None])[0], K[:2, 2], atol=1e-9)
         np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
 
 

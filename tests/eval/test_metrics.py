@@ -114,7 +114,7 @@ def test_proj2d_of_a_sideways_shift():
     assert M.proj2d_error(pts, T_est, T_gt, K) == pytest.approx(np.mean(500.0 * 0.004 / z), rel=1e-9)
 
 
-def test_bad_poses_and_points_are_named():
+def test_bad_poses_and_points_are_named(unchecked):
     with pytest.raises(ValueError, match="T_gt: expected a 4x4 or 3x4 rigid transform"):
         M.pose_errors(np.eye(4), np.eye(3))
     with pytest.raises(ValueError, match="T_est: rotation is not orthonormal"):

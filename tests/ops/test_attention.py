@@ -149,6 +149,7 @@ def test_masked_softmax_excludes_masked_entries():
     assert np.all(out[1] == 0)
 
 
+@pytest.mark.usefixtures("unchecked")
 @pytest.mark.parametrize(
     ("q_shape", "k_shape", "v_shape", "name"),
     [
@@ -169,6 +170,7 @@ def test_attention_shape_errors_name_argument(q_shape, k_shape, v_shape, name):
                 fn(q, k, v)
 
 
+@pytest.mark.usefixtures("unchecked")
 def test_attention_mask_shape_errors():
     q, k = jnp.zeros((2, 4, 2, 8)), jnp.zeros((2, 5, 2, 8))
     with pytest.raises(ValueError, match="q_mask must have shape"):

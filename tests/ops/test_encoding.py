@@ -125,6 +125,7 @@ def test_normalize_keypoints_3d_padding_invariant(seed, n_real):
     np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.usefixtures("unchecked")
 def test_normalize_keypoints_3d_shape_errors():
     with pytest.raises(ValueError, match=r"kpts must have shape \[B, N, 3\]"):
         normalize_keypoints_3d(jnp.zeros((5, 3)))

@@ -128,6 +128,7 @@ def test_fine_expectation_matches_torch(m, ww, c):
     np.testing.assert_allclose(ours[:, 2], std, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.usefixtures("unchecked")
 def test_fine_shape_errors():
     feat = jnp.zeros((8, 12, 3))
     with pytest.raises(ValueError, match="window must be a positive odd int"):

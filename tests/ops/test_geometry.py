@@ -179,7 +179,7 @@ def test_is_rigid_numpy_and_jax():
         "last_row": T + np.array([[0, 0, 0, 0]] * 3 + [[0.1, 0, 0, 0]]),
         "nan": np.where(np.eye(4) > 0, np.nan, T),
     }
-    assert bool(g.is_rigid(T)) and isinstance(g.is_rigid(T), np.bool_)
+    assert bool(g.is_rigid(T)) and isinstance(g.is_rigid(T), np.ndarray) and g.is_rigid(T).shape == ()
     assert bool(g.is_rigid(T.tolist()))
     for name, B in bad.items():
         assert not bool(g.is_rigid(B)), name
@@ -196,7 +196,7 @@ def test_is_rigid_numpy_and_jax():
     assert bool(g.is_rigid(near, 1e-4)) and not bool(g.is_rigid(near, 1e-8))
 
 
-def test_assert_rigid_messages():
+def test_assert_rigid_messages(unchecked):
     T = _random_T(np.random.default_rng(8))
     np.testing.assert_array_equal(g.assert_rigid(T), T)
     with pytest.raises(ValueError, match=r"poses/3.txt: expected a 4x4"):
@@ -211,7 +211,7 @@ def test_assert_rigid_messages():
         g.assert_rigid(np.full((4, 4), np.nan))
 
 
-def test_bad_shapes_raise_clear_errors():
+def test_bad_shapes_raise_clear_errors(unchecked):
     with pytest.raises(ValueError, match="4x4"):
         g.invert(jnp.eye(3))
     with pytest.raises(ValueError, match="points_a"):
@@ -278,7 +278,7 @@ def test_numpy_and_jax_inputs_give_the_same_geometry():
         for name, (fn, args) in cases.items():
             out_np = fn(*args)
             out_jx = fn(*(jnp.asarray(a) for a in args))
-            assert isinstance(out_np, np.ndarray | np.floating) and not isinstance(out_np, jax.Array), name
+            assert isinstance(out_np, np.ndarray) and not isinstance(out_np, jax.Array), name
             assert isinstance(out_jx, jax.Array), name
             np.testing.assert_allclose(out_np, np.asarray(out_jx), rtol=1e-12, atol=1e-12, err_msg=name)
     with pytest.raises(ValueError, match="zero or non-finite norm"):
@@ -325,7 +325,7 @@ def test_warp_with_depth_and_the_occlusion_rule():
     assert not seen.any()
 
 
-def test_sample_depth_lookup_modes():
+def test_sample_depth_lookup_modes(unchecked):
     depth = np.arange(12.0).reshape(3, 4) + 1.0
     kpts = np.array([[1.6, 0.4], [1.5, 1.5], [2.5, 0.0], [-0.6, 0.0], [np.nan, 1.0], [3.4, 2.4]])
     v, inside = g.sample_depth(depth, kpts, "round")

@@ -156,6 +156,7 @@ def _focal_value_and_grad(conf, gt, alpha):
     return jax.value_and_grad(lambda c: focal_loss(c, gt, alpha=alpha, gamma=2.0))(conf)
 
 
+@pytest.mark.usefixtures("unchecked")
 def test_focal_shape_errors():
     with pytest.raises(ValueError, match="conf_gt must have the shape"):
         focal_loss(jnp.ones((3, 4)), jnp.ones((3, 5)))
@@ -236,6 +237,7 @@ def _fine_value_and_grad(expec_f, gt, valid):
     return jax.value_and_grad(fine_l2_with_std_loss)(expec_f, gt, valid)
 
 
+@pytest.mark.usefixtures("unchecked")
 def test_fine_shape_errors():
     with pytest.raises(ValueError, match="expec_f must have shape"):
         fine_l2_with_std_loss(jnp.ones((4, 2)), jnp.ones((4, 2)))

@@ -152,6 +152,7 @@ def test_extract_matches_truncation_and_vmap():
     assert m.i_ids.dtype == jnp.int32 and m.num.dtype == jnp.int32
 
 
+@pytest.mark.usefixtures("unchecked")
 def test_matching_shape_errors():
     with pytest.raises(ValueError, match=r"feat1 must have shape \[\*B, S, C\]"):
         similarity(jnp.zeros((1, 4, 8)), jnp.zeros((1, 5, 6)), 0.1)

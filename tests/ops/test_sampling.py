@@ -97,6 +97,7 @@ def test_sampling_outside_gives_zeros_and_vmaps():
     np.testing.assert_allclose(np.asarray(batched[1, 2]), 2)
 
 
+@pytest.mark.usefixtures("unchecked")
 def test_sampling_shape_errors():
     with pytest.raises(ValueError, match=r"feat must have shape \[h, w, C\]"):
         sample_nearest(jnp.zeros((1, 4, 4, 2)), jnp.zeros((3, 2)), (32, 32))

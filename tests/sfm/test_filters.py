@@ -19,5 +19,10 @@ def test_inside_box_any_orientation():
     T[:3, :3], T[:3, 3] = Rotation.from_rotvec([0.3, -1.0, 0.5]).as_matrix(), [0.1, 0.2, -0.3]
     np.testing.assert_array_equal(inside_box(transform_points(T, pts), transform_points(T, corners)),
                                   [True, True, False, False, False])
+
+
+@pytest.mark.usefixtures("unchecked")  # our ValueError, not the shape checker's TypeCheckError
+def test_inside_box_needs_eight_corners():
+    corners = box_corners_from_extents(np.array([0.2, 0.1, 0.4]))
     with pytest.raises(ValueError, match=r"\[8, 3\]"):
-        inside_box(pts, corners[:4])
+        inside_box(np.zeros((5, 3)), corners[:4])

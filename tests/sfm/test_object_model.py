@@ -42,6 +42,7 @@ def test_save_load_round_trip(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model"]  # nothing left behind
 
 
+@pytest.mark.usefixtures("unchecked")  # our ObjectModelError messages, not the shape checker's
 def test_inconsistent_models_are_refused():
     m = _model()
     base = dict(points=m.points, desc_coarse=m.desc_coarse, desc_fine=m.desc_fine, track_start=m.track_start,

@@ -12,7 +12,7 @@ def _poses_about_z(angles_deg):
     return make_transform(R, np.tile([0.0, 0.0, 1.0], (len(angles_deg), 1)))
 
 
-def test_pairs_by_rotation_selects_the_angle_range_both_ways():
+def test_pairs_by_rotation_selects_the_angle_range_both_ways(unchecked):
     T = _poses_about_z([0.0, 15.0, 30.0, 100.0])
     np.testing.assert_allclose(relative_rotation_deg(T)[0], [0.0, 15.0, 30.0, 100.0], atol=1e-9)
     pairs = pairs_by_rotation(T, 10.0, 40.0)

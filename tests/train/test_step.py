@@ -205,6 +205,7 @@ def test_bad_loss_and_batch_are_named():
         )
 
 
+@pytest.mark.usefixtures("unchecked")  # our ValueError for a bad schedule, not the checker's Literal error
 def test_config_validation():
     with pytest.raises(ValueError, match="accum_steps"):
         OptimConfig(accum_steps=0)

@@ -248,7 +248,7 @@ def test_vmap_over_batch_equals_single():
             )
 
 
-def test_bad_inputs_raise():
+def test_bad_inputs_raise(unchecked):
     d = np.ones((H, W), np.float32)
     with pytest.raises(ValueError, match="K0 must be 3x3"):
         coarse_supervision(d, d, np.eye(4), K, np.eye(4), np.eye(4))
