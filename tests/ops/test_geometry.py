@@ -79,7 +79,10 @@ def test_rotation_error_known_angles_and_clamps():
         dR = Rotation.from_rotvec(np.radians(deg) * axis / np.linalg.norm(axis)).as_matrix()
         with jax.enable_x64(True):
             err = float(g.rotation_error_deg(jnp.asarray(dR @ R_gt), jnp.asarray(R_gt)))
-        assert err == pytest.approx(deg, abs=1e-6)
+        # The trace-based angle resolves small angles only to about sqrt(rounding of the trace): 1 - cos t ~ t^2 / 2,
+        # so a trace off by a few eps64 moves t by ~sqrt(8 eps64) rad = 2.4e-6 deg (measured 1.2e-6 deg at t = 0
+        # without FMA). A real bug (a missing transpose, radians for degrees, a wrong trace) is off by far more.
+        assert err == pytest.approx(deg, abs=float(np.degrees(np.sqrt(8 * np.finfo(np.float64).eps))))
     # trace slightly above 3 (reference clamp) and slightly below -1 (our extra clamp): no NaN.
     assert float(g.rotation_error_deg(jnp.eye(3) * (1 + 1e-6), jnp.eye(3))) == 0.0
     flip = np.diag([-1.0, -1.0, 1.0]) * (1 + 1e-6)

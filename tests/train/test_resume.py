@@ -119,8 +119,12 @@ def reference_run(tmp_path_factory):
 
 
 def _stop_after_first_checkpoint(workdir, sig):
-    """Start the run, send `sig` once its first checkpoint exists; returns (process, steps saved, stderr)."""
-    proc = subprocess.Popen(_cmd(workdir, 0.1), env=ENV, stderr=subprocess.PIPE, text=True)
+    """Start the run, send `sig` once its first checkpoint exists; returns (process, steps saved, stderr).
+
+    The run is slowed to 0.5 s per load (~24 s for the whole run) so that the signal lands mid-run even on a
+    loaded machine: at 0.1 s the rest of the run (~5 s) finished before a busy machine delivered it (CI saw it).
+    The delay changes when batches are ready, never their content, so the resumed run is still bit-exact."""
+    proc = subprocess.Popen(_cmd(workdir, 0.5), env=ENV, stderr=subprocess.PIPE, text=True)
     ckdir = workdir / "checkpoints"
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None:
