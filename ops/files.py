@@ -158,6 +158,22 @@ def decode_config(data: Any, *, trusted_modules: tuple[str, ...] = TRUSTED_MODUL
     return data
 
 
+def require_at_least(config: Any, minimum: int, *names: str) -> None:
+    """ValueError `"<Class>.<name> must be >= <minimum>, got <value>"` for the first field of `names` below it
+    (the shared check of the frozen configs' `__post_init__`)."""
+    for name in names:
+        if getattr(config, name) < minimum:
+            raise ValueError(f"{type(config).__name__}.{name} must be >= {minimum}, got {getattr(config, name)}")
+
+
+def require_image_side(config: Any, name: str = "size", stride: int = 8) -> None:
+    """ValueError unless `config.<name>` is a multiple of `stride` and at least two strides (one coarse cell
+    pair), the side every network config and image-pair config needs."""
+    side = getattr(config, name)
+    if side % stride or side < 2 * stride:
+        raise ValueError(f"{type(config).__name__}.{name} must be a multiple of {stride} >= {2 * stride}, got {side}")
+
+
 def save_config(path: str | os.PathLike, config: Any) -> None:
     """Write `config` (a dataclass, or a JSON-ready dict/list holding dataclasses) to `path` as encoded JSON."""
     atomic_write_text(path, json.dumps(encode_config(config), indent=2, sort_keys=True) + "\n")

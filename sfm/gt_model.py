@@ -17,6 +17,7 @@ import numpy as np
 from flax import nnx
 from onepose_jax.data.onepose import read_box
 from onepose_jax.data.views import RenderedViews
+from onepose_jax.ops.files import require_at_least, require_image_side
 from onepose_jax.ops.geometry import backproject, invert, points_visible, transform_points
 from onepose_jax.sfm.features import average_features, backbone_maps
 from onepose_jax.sfm.filters import inside_box
@@ -41,11 +42,8 @@ class GroundTruthModelConfig:
     seed: tuple[int, ...] = (0,)
 
     def __post_init__(self) -> None:
-        if self.size % 8 or self.size < 16:
-            raise ValueError(f"GroundTruthModelConfig.size must be a multiple of 8 >= 16, got {self.size}")
-        for name in ("ref_every", "grid_stride", "max_points"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"GroundTruthModelConfig.{name} must be >= 1, got {getattr(self, name)}")
+        require_image_side(self)
+        require_at_least(self, 1, "ref_every", "grid_stride", "max_points")
 
 
 def ground_truth_model(views: RenderedViews, loftr: nnx.Module,

@@ -13,6 +13,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
+from onepose_jax.ops.files import require_at_least
+
 
 @dataclass(frozen=True)
 class OptimConfig:
@@ -98,9 +100,7 @@ class TrainConfig:
     train_mode: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("batch_size", "epochs", "log_every", "ckpt_every", "keep_last", "prefetch"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        require_at_least(self, 1, "batch_size", "epochs", "log_every", "ckpt_every", "keep_last", "prefetch")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"TrainConfig.max_steps must be >= 1 or None, got {self.max_steps}")
         if self.best_mode not in ("min", "max"):

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 from onepose_jax.data.pair import Pair
+from onepose_jax.ops.files import require_image_side
 from onepose_jax.ops.losses import LOFTR_DENSE_FOCAL, LOFTR_SPARSE_FOCAL, fine_l2_with_std_loss, focal_loss
 from onepose_jax.train.supervision import SFM_LOFTR, SupervisionConfig, coarse_supervision, fine_supervision
 
@@ -59,8 +60,7 @@ class LoftrTaskConfig:
     supervision: SupervisionConfig = field(default_factory=lambda: SFM_LOFTR)
 
     def __post_init__(self) -> None:
-        if self.size % 8 or self.size < 16:
-            raise ValueError(f"LoftrTaskConfig.size must be a multiple of 8 >= 16, got {self.size}")
+        require_image_side(self)
         if self.coarse_focal not in ("sparse", "dense"):
             raise ValueError(f"coarse_focal must be 'sparse' or 'dense', got {self.coarse_focal!r}")
         if self.num_fine < 1:

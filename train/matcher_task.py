@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+from onepose_jax.ops.files import require_at_least, require_image_side
 from onepose_jax.ops.geometry import points_visible
 from onepose_jax.ops.losses import ONEPOSE_PLUS_FOCAL, fine_l2_with_std_loss, focal_loss
 from onepose_jax.train.loftr_task import sample_gt_matches
@@ -53,11 +54,8 @@ class MatcherTaskConfig:
     data_seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.size % 8 or self.size < 16:
-            raise ValueError(f"MatcherTaskConfig.size must be a multiple of 8 >= 16, got {self.size}")
-        for name in ("ref_every", "grid_stride", "max_points", "num_fine"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"MatcherTaskConfig.{name} must be >= 1, got {getattr(self, name)}")
+        require_image_side(self)
+        require_at_least(self, 1, "ref_every", "grid_stride", "max_points", "num_fine")
 
 
 def matcher_loss(model: nnx.Module, batch: dict, key: jax.Array, config: MatcherTaskConfig):
@@ -138,6 +136,7 @@ class MatcherSamples:
     def __init__(self, capture_dirs, loftr: nnx.Module, config: MatcherTaskConfig = MatcherTaskConfig()) -> None:
         from onepose_jax.data.onepose import read_object
         from onepose_jax.data.views import RenderedViews
+        from onepose_jax.nets.points import pad_points
         from onepose_jax.sfm.gt_model import GroundTruthModelConfig, ground_truth_model
         from onepose_jax.sfm.object_model import ObjectModel
 
@@ -147,7 +146,7 @@ class MatcherSamples:
             raise ValueError(f"--task.models names {len(config.models)} object models for {len(capture_dirs)} "
                              "captures: give one per capture, in the same order")
         self.config = config
-        self.objects = []  # (views, ObjectModel)
+        self.objects = []  # (views, ObjectModel, its PaddedPoints)
         self.queries = []  # (object, sequence, frame)
         for o, obj_dir in enumerate(capture_dirs):
             views = RenderedViews(read_object(obj_dir).sequence_dirs)
@@ -161,7 +160,9 @@ class MatcherSamples:
             if model.num_points > config.max_points:
                 raise ValueError(f"object model of {obj_dir} has {model.num_points} points, more than "
                                  f"max_points={config.max_points}")
-            self.objects.append((views, model))
+            # padded once per object: every sample of the object shares the same cloud
+            self.objects.append((views, model, pad_points(model.points, model.desc_coarse, model.desc_fine,
+                                                          config.max_points)))
             for s, seq in enumerate(views.sequences):
                 self.queries += [(o, s, i) for i in range(len(seq))]
 
@@ -171,16 +172,13 @@ class MatcherSamples:
     def load(self, indices: np.ndarray, seeds: np.ndarray) -> dict:
         """Samples `indices` [n] stacked: image [n, S, S], keypoints3d [n, P, 3], desc3d_coarse [n, P, Cc],
         desc3d_fine [n, P, Cf], valid3d / observed [n, P], K [n, 3, 3], T_cam_obj [n, 4, 4] (P = max_points)."""
-        from onepose_jax.nets.points import pad_points
-
         out = []
         for k in np.asarray(indices):
             o, s, i = self.queries[int(k)]
-            views, model = self.objects[o]
+            views, model, pad = self.objects[o]
             q = views.view(s, i, self.config.size)
             _, observed = points_visible(model.points, q["T_cam_obj"], q["K"], q["depth"],
                                          rel_thr=self.config.visibility_rel)
-            pad = pad_points(model.points, model.desc_coarse, model.desc_fine, self.config.max_points)
             obs = np.zeros(self.config.max_points, bool)
             obs[: model.num_points] = observed
             out.append({"image": q["image"].astype(np.float32), "keypoints3d": pad.keypoints3d,

@@ -12,6 +12,8 @@ from onepose_jax.ops.files import (
     decode_config,
     encode_config,
     load_config,
+    require_at_least,
+    require_image_side,
     save_config,
 )
 
@@ -115,3 +117,18 @@ def test_config_errors_name_the_problem(tmp_path):
         load_config(tmp_path / "inner.json", expected=Outer, trusted_modules=TRUSTED)
     with pytest.raises(ConfigError, match="missing.json: cannot read config"):
         load_config(tmp_path / "missing.json")
+
+
+def test_field_checks_name_the_config_and_the_field():
+    @dataclass(frozen=True)
+    class Sized:
+        size: int = 64
+        steps: int = 1
+
+    require_at_least(Sized(), 1, "steps")
+    require_image_side(Sized())
+    with pytest.raises(ValueError, match=r"Sized.steps must be >= 1, got 0"):
+        require_at_least(Sized(steps=0), 1, "size", "steps")
+    for bad in (60, 8):
+        with pytest.raises(ValueError, match=rf"Sized.size must be a multiple of 8 >= 16, got {bad}"):
+            require_image_side(Sized(size=bad))
