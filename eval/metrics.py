@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import trimesh
-from onepose_jax.ops.geometry import assert_rigid, project, rotation_error_deg
+from onepose_jax.ops.geometry import assert_rigid, make_transform, project, rotation_error_deg
 from scipy.spatial import cKDTree
 
 # Length units the reference accepts for poses (`metric_utils.py:query_pose_error`), as cm per unit.
@@ -47,11 +47,8 @@ def rotation_matrix(axis: Sequence[float], angle_deg: float) -> np.ndarray:
 
 
 def pose_matrix(R: np.ndarray, t: Sequence[float]) -> np.ndarray:
-    """Stack R (3, 3) and t (3,) into a 4x4 homogeneous transform."""
-    T = np.eye(4)
-    T[:3, :3] = np.asarray(R, dtype=np.float64)
-    T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
-    return T
+    """Stack R (3, 3) and t (3,) into a 4x4 homogeneous transform (float64; `ops.geometry.make_transform`)."""
+    return make_transform(np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64).reshape(3))
 
 
 def as_pose(T: np.ndarray, name: str = "pose", tol: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
