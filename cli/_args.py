@@ -7,6 +7,9 @@ positional). `parse` turns argv into that dataclass with the same tyro settings 
 
 from __future__ import annotations
 
+import contextlib
+import io
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TypeVar
@@ -29,7 +32,34 @@ def parse(cls: type[T], argv: Sequence[str], prog: str, default: Any = None) -> 
     import tyro
 
     kwargs = {} if default is None else {"default": default}
-    return tyro.cli(cls, args=list(argv), prog=prog, config=(tyro.conf.FlagCreatePairsOff,), **kwargs)
+    told = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(told):
+            return tyro.cli(cls, args=list(argv), prog=prog, config=(tyro.conf.FlagCreatePairsOff,), **kwargs)
+    except SystemExit as stop:
+        if stop.code in (None, 0):
+            sys.stderr.write(told.getvalue())
+            raise
+        raise UsageError(one_line(told.getvalue(), prog) or f"bad command line (see {prog} --help)") from None
+
+
+_BOX = "│╭╮╰╯─┃━┏┓┗┛ \t"
+
+
+def one_line(panel: str, prog: str) -> str:
+    """tyro's error panel (a box of sections) as one line: sections joined by '; ', the help hint last."""
+    sections: list[list[str]] = [[]]
+    for raw in panel.splitlines():
+        text = raw.strip(_BOX)
+        if not text:
+            if raw.strip():
+                sections.append([])  # a rule inside the box separates sections
+            continue
+        if text.startswith("For full helptext"):
+            break
+        sections[-1].append(" ".join(text.split()))
+    body = "; ".join(" ".join(sec) for sec in sections if sec)
+    return f"{body} (see {prog} --help)" if body else ""
 
 
 def check_weights(path: Path | None) -> None:

@@ -64,10 +64,10 @@ def run(argv: list[str]) -> int:
     bundled, obj = _pick_object(args.object)
     from onepose_jax.eval import match_eval as me
 
+    model, config = me.load_loftr_model(args.weights)  # before rendering: a bad checkpoint fails fast
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     [(obj_dir, t_render)] = me.render_objects(bundled, [obj], out / "capture", reuse=False)
-    model, config = me.load_loftr_model(args.weights)
     matchers = me.make_matchers(model)
     sets = me.pair_sets([obj_dir], rendered=args.pairs, homography=0, stereo=False, seed=args.seed, size=args.size)
     result = me.run_match_eval([obj_dir], matchers, sets, pictures=lambda m, _obj: out / f"matches_{m}.png")

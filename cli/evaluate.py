@@ -54,7 +54,8 @@ def parse_args(argv: list[str]) -> EvaluateArgs:
 
 
 def check(args: EvaluateArgs) -> None:
-    """The command line's checks that need no heavy import (UsageError / FileNotFoundError)."""
+    """The command line's checks that need no heavy import (UsageError / FileNotFoundError / CaptureError):
+    the flags, then every capture frame (decoded, sizes and poses checked)."""
     if args.size % 8 or args.size <= 0:
         raise UsageError(f"--size must be a positive multiple of 8, got {args.size}")
     for name in ("rendered", "homography"):
@@ -64,6 +65,10 @@ def check(args: EvaluateArgs) -> None:
     missing = [str(d) for d in args.captures if not (d / "render.json").is_file()]
     if missing:
         raise FileNotFoundError(f"not rendered object folders (no render.json): {', '.join(missing)}")
+    if args.captures:  # every frame decoded and checked now: bad input fails before a model loads or compiles
+        from onepose_jax.data.views import RenderedViews
+
+        RenderedViews(args.captures)
 
 
 def run(argv: list[str]) -> int:

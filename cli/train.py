@@ -92,11 +92,14 @@ def _build_loftr(args):
     from onepose_jax.train.loop import Task
 
     config = _preset(args.preset)
-    model = LoFTR(config, rngs=nnx.Rngs(args.train.seed))
+    data = make_loftr_data(args.task)  # reads and checks every capture: bad input fails before any compile
+    init = None
     if args.init is not None:
         init, init_cfg = load_model(args.init)
         if init_cfg != config:
             raise ValueError(f"--init {args.init} holds a different LoFTR config than --preset {args.preset}")
+    model = LoFTR(config, rngs=nnx.Rngs(args.train.seed))
+    if init is not None:
         nnx.update(model, nnx.state(init, nnx.Any(nnx.Param, nnx.BatchStat)))
     cfg = args.train
     validate = None
@@ -107,7 +110,7 @@ def _build_loftr(args):
             cfg = dataclasses.replace(cfg, best_metric=default_best_metric(args.task))
     else:
         cfg = dataclasses.replace(cfg, best_metric=None)
-    task = Task(make_loftr_loss(args.task), make_loftr_data(args.task), validate)
+    task = Task(make_loftr_loss(args.task), data, validate)
     extra = {"network": "loftr", "preset": args.preset, "model_config": encode_config(config),
              "task": encode_config(args.task), "init": args.init}
     return model, task, cfg, extra
@@ -115,6 +118,8 @@ def _build_loftr(args):
 
 def _build_matcher(args):
     from flax import nnx
+    from onepose_jax.data.onepose import read_object
+    from onepose_jax.data.views import RenderedViews
     from onepose_jax.nets.matcher import OnePosePlusMatcher
     from onepose_jax.ops.files import encode_config
     from onepose_jax.train.loop import Task
@@ -126,11 +131,17 @@ def _build_matcher(args):
     )
 
     config = _preset(args.preset)
-    model = OnePosePlusMatcher(config, rngs=nnx.Rngs(args.train.seed))
+    # the captures first (every frame decoded and checked): bad input fails before a network is built
+    if not args.task.captures:
+        raise UsageError("onepose train matcher needs --task.captures (rendered object folders)")
+    for capture in args.task.captures:
+        RenderedViews(read_object(capture).sequence_dirs)
     loftr = load_feature_loftr(args.task.loftr, args.task.loftr_preset, args.train.seed)
+    data = make_matcher_data(args.task, loftr)
+    model = OnePosePlusMatcher(config, rngs=nnx.Rngs(args.train.seed))
     if args.task.init_backbone:
         init_backbone_from(model, loftr)  # OnePose++ starts its backbone from the SfM LoFTR (SPEC 3)
-    task = Task(make_matcher_loss(args.task), make_matcher_data(args.task, loftr), None)
+    task = Task(make_matcher_loss(args.task), data, None)
     cfg = dataclasses.replace(args.train, val_every=0, best_metric=None)
     extra = {"network": "matcher", "preset": args.preset, "model_config": encode_config(config),
              "task": encode_config(args.task)}

@@ -93,8 +93,10 @@ PRESETS = {
     # the same images, half as many (half the time): 12 reference views, 30 degrees apart (wider SfM
     # baselines than 'default'), and 4 test frames (a smoke test of the evaluation); docs/rendering.md
     "small": CaptureConfig(frames=12, test_frames=4),
-    # small and clean: for tests and quick looks
-    "tiny": CaptureConfig(frames=4, full_size=(160, 120), crop_size=64, supersample=1, degrade=0.0),
+    # small and clean: for tests and quick looks. 12 reference views, 30 degrees apart, so training and
+    # the SfM find pairs in the 10-40 degree band (4 views, 90 degrees apart, gave none); 4 test frames
+    "tiny": CaptureConfig(frames=12, test_frames=4, full_size=(160, 120), crop_size=64, supersample=1,
+                          degrade=0.0),
 }
 
 

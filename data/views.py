@@ -44,6 +44,39 @@ def _read_depth(path: str) -> np.ndarray:
     return d
 
 
+def _render_config(meta: Path) -> dict:
+    try:
+        config = json.loads(meta.read_text())["config"]
+    except (ValueError, KeyError, TypeError) as err:
+        raise CaptureError(f"{meta}: not a render.json written by data/synth ({err})") from err
+    if not isinstance(config, dict):
+        raise CaptureError(f"{meta}: 'config' must be an object")
+    return config
+
+
+def _verify_frames(seq, crop_size: int | None, meta: Path) -> None:
+    """Decode every frame of `seq` once: CaptureError naming the file that is truncated, of the wrong kind,
+    or of a size that disagrees with its frame (square crops of render.json's crop_size, whose K_crop was
+    made for that size; depth the size of its full frame)."""
+    for i in range(len(seq.names)):
+        crop = _read_gray(str(seq.image_paths[i]))
+        if crop.shape[0] != crop.shape[1]:
+            raise CaptureError(f"{seq.image_paths[i]}: color/ crops must be square, got {crop.shape[1]}x{crop.shape[0]}")
+        if crop_size is not None and crop.shape[0] != crop_size:
+            raise CaptureError(f"{seq.image_paths[i]}: crop is {crop.shape[1]}x{crop.shape[0]} but {meta} records "
+                               f"crop_size {crop_size} (its intrin_ba/ K is for that size)")
+        full = cv2.imread(str(seq.full_image_paths[i]), cv2.IMREAD_GRAYSCALE)
+        if full is None:
+            raise CaptureError(f"{seq.full_image_paths[i]}: image cannot be decoded (truncated or corrupt)")
+        depth = cv2.imread(str(seq.extra_paths["depth"][i]), cv2.IMREAD_UNCHANGED)
+        if depth is None or depth.dtype != np.uint16 or depth.ndim != 2:
+            raise CaptureError(f"{seq.extra_paths['depth'][i]}: depth must be a single-channel uint16 PNG "
+                               "(0.1 mm units) that decodes")
+        if depth.shape != full.shape:
+            raise CaptureError(f"{seq.extra_paths['depth'][i]}: depth is {depth.shape[1]}x{depth.shape[0]} but "
+                               f"its frame {seq.full_image_paths[i]} is {full.shape[1]}x{full.shape[0]}")
+
+
 def sequence_dirs(capture_dirs: Sequence[str | Path]) -> list[Path]:
     """Sequence folders of `capture_dirs`: each entry is a sequence (holds `color/`) or an object folder
     (its sequences in natural order)."""
@@ -58,11 +91,13 @@ class RenderedViews:
     """Frames of rendered sequences with depth, cut into square training views.
 
     Each sequence needs `depth/`, `color_full/`, `intrin/` and `reproj_box/` (as `data/synth.py` writes);
-    CaptureError names what is missing. The crop style ('reference' leaves the crop black outside the box's
+    CaptureError names what is missing. With `verify` (the default) every crop, full frame and depth map is
+    decoded once here and their sizes checked against each other, so a truncated file or a depth map of
+    another size fails before any compile or training step, naming the file. The crop style ('reference' leaves the crop black outside the box's
     cut; depth is zeroed there) is read from the object's render.json, 'reference' when absent.
     """
 
-    def __init__(self, capture_dirs: Sequence[str | Path]) -> None:
+    def __init__(self, capture_dirs: Sequence[str | Path], verify: bool = True) -> None:
         self.sequences = []
         self.crop_styles = []
         for p in sequence_dirs(capture_dirs):
@@ -72,7 +107,10 @@ class RenderedViews:
                 if value is None:
                     raise CaptureError(f"{p}: rendered training views need {what} (write captures with data/synth)")
             meta = p.parent / "render.json"
-            style = json.loads(meta.read_text())["config"]["crop_style"] if meta.is_file() else "reference"
+            config = _render_config(meta) if meta.is_file() else {}
+            style = config.get("crop_style", "reference")
+            if verify:
+                _verify_frames(seq, config.get("crop_size"), meta)
             self.sequences.append(seq)
             self.crop_styles.append(style)
 

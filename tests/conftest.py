@@ -13,6 +13,19 @@ jax.config.update("jax_default_matmul_precision", "highest")
 REPO = Path(__file__).resolve().parents[1]
 PARITY_DIR = Path(os.environ.get("ONEPOSE_PARITY_DIR", REPO.parent / "shared" / "parity"))
 
+# One persistent XLA compilation cache for the run, its workers and the subprocesses they start (set in the
+# environment, which subprocesses inherit): the suite compiles the same train step, initialisers and
+# networks in many tests (a resumed run recompiles its step, each CLI run its initialisers). The cache key is
+# the optimised program with the compiler's version and flags, so a hit returns the program a compile would
+# have built; results do not change, only the time. ONEPOSE_TEST_JAX_CACHE=off compiles everything afresh.
+_cache = os.environ.setdefault("ONEPOSE_TEST_JAX_CACHE", str(REPO / ".pytest_cache" / "jax-compilation"))
+if _cache != "off":
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _cache)
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                      float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+
 
 @pytest.fixture
 def unchecked():

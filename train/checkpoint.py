@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -115,9 +117,55 @@ class Checkpointer:
             )
         except (ValueError, KeyError, TypeError) as err:
             raise ValueError(
-                f"checkpoint {self.directory / str(step)} does not match this model/optimiser: {err}"
+                f"checkpoint {self.directory / str(step)} cannot be restored into this model/optimiser: {err}"
             ) from err
         return out.state, out.meta
+
+    def restore_newest(
+        self, abstract_state: Any, check_meta: Callable[[int, dict[str, Any]], None]
+    ) -> tuple[int | None, Any, dict[str, Any] | None, list[tuple[int, str]]]:
+        """Restore the newest checkpoint that reads back, newest first.
+
+        check_meta(step, meta) raises for a checkpoint that reads but does not belong to this run (another
+        config): that error propagates, since an older checkpoint of the same folder would not belong either.
+        A checkpoint whose meta or arrays do not read back (truncated, bit-flipped, deleted files) is moved
+        to `<directory>-skipped/<step>` (kept for inspection, out of the way of the steps the resumed run
+        writes again) and the next older one is tried. Returns (step, state, meta, skipped), with
+        skipped = [(step, reason)]; step is None when there is no checkpoint. Raises ValueError naming every
+        checkpoint and its problem when none reads back.
+        """
+        skipped: list[tuple[int, str]] = []
+        for step in reversed(self.all_steps()):
+            try:
+                meta = self.read_meta(step)
+            except (OSError, ValueError) as err:  # JSONDecodeError is a ValueError
+                skipped.append((step, f"meta unreadable: {err}"))
+                continue
+            check_meta(step, meta)
+            try:
+                state, meta = self.restore(step, abstract_state)
+            except Exception as err:  # orbax/TensorStore raise many types for a damaged file
+                skipped.append((step, _first_line(err)))
+                continue
+            self._set_aside([s for s, _ in skipped])
+            return step, state, meta, skipped
+        if skipped:
+            listed = "; ".join(f"checkpoint {s}: {why}" for s, why in skipped)
+            raise ValueError(f"no checkpoint in {self.directory} reads back ({listed}); "
+                             f"remove the folder (or use a new workdir) to start afresh")
+        return None, abstract_state, None, []
+
+    def _set_aside(self, steps: list[int]) -> None:
+        if not steps:
+            return
+        aside = self.directory.parent / f"{self.directory.name}-skipped"
+        aside.mkdir(parents=True, exist_ok=True)
+        for step in steps:
+            target = aside / str(step)
+            if target.exists():
+                shutil.rmtree(target)
+            os.replace(self.directory / str(step), target)
+        self._mgr.reload()
 
     def wait(self) -> None:
         """Block until background saves are on disk."""
@@ -126,3 +174,8 @@ class Checkpointer:
     def close(self) -> None:
         """Finish pending saves and release the manager."""
         self._mgr.close()
+
+
+def _first_line(err: BaseException, limit: int = 300) -> str:
+    text = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+    return text if len(text) <= limit else text[:limit] + "..."

@@ -124,12 +124,13 @@ class RunLogger:
             for k, v in metrics.items():
                 self._tb.add_scalar(f"val/{k}", float(v), step)
 
-    def log_event(self, step: int, values: dict[str, float]) -> None:
-        """A line of other figures at `step` (e.g. first_step_s: compile + first update, seconds)."""
+    def log_event(self, step: int, values: dict[str, float | str]) -> None:
+        """A line of other figures at `step` (e.g. first_step_s: compile + first update, seconds; a skipped
+        checkpoint and why)."""
         if not self.enabled:
             return
         rec = {"step": step, "time": round(time.perf_counter() - self.t0, 4)}
-        rec.update({k: _finite(float(v)) for k, v in values.items()})
+        rec.update({k: v if isinstance(v, str) else _finite(float(v)) for k, v in values.items()})
         self._write(rec)
 
     def advance(self, n: int = 1) -> None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -31,7 +32,8 @@ from onepose_jax.train.optim import make_optimizer, make_schedule
 from onepose_jax.train.step import LossFn, make_train_step, merge_model, split_model
 
 # fields that change how a run is shown, not what it computes: may differ on resume
-_COSMETIC = ("progress", "tensorboard", "async_checkpointing", "prefetch", "log_every")
+# (workdir: a run folder may be moved or copied and resumed from its new place)
+_COSMETIC = ("progress", "tensorboard", "async_checkpointing", "prefetch", "log_every", "workdir")
 
 
 @runtime_checkable  # Task.data is annotated with it, and the test run checks annotations (isinstance)
@@ -177,11 +179,22 @@ def _without_cosmetic(full_cfg: dict[str, Any]) -> dict[str, Any]:
     return {**full_cfg, "train": {**train, "fields": fields}}
 
 
-def _check_config(workdir: Path, full_cfg: dict[str, Any]) -> None:
-    """Write config.json, or check that a resumed run uses the same (non-cosmetic) config."""
+def _check_config(workdir: Path, full_cfg: dict[str, Any], resuming: bool) -> None:
+    """Write config.json; when resuming, first check that it holds the same (non-cosmetic) config.
+
+    A folder without checkpoints has nothing to resume, so a config.json left by a start that failed
+    before its first checkpoint is overwritten: the corrected command runs.
+    """
     path = workdir / "config.json"
-    if path.exists() and _without_cosmetic(json.loads(path.read_text())) != _without_cosmetic(full_cfg):
-        raise ValueError(f"{path} holds a different config than this run; resume with the same config or use a new workdir")
+    if resuming and path.exists():
+        try:
+            stored = json.loads(path.read_text())
+        except ValueError as err:
+            raise ValueError(f"{path} is not valid JSON ({err}); restore it or use a new workdir") from err
+        if _without_cosmetic(stored) != _without_cosmetic(full_cfg):
+            raise ValueError(
+                f"{path} holds a different config than this run; resume with the same config or use a new workdir"
+            )
     atomic_write_text(path, json.dumps(full_cfg, indent=2, sort_keys=True) + "\n")
 
 
@@ -204,8 +217,6 @@ def train(
     # one config codec (ops.files): `decode_config(config.json["train"])` gives the TrainConfig back
     full_cfg = json.loads(json.dumps({"train": encode_config(cfg), "extra": extra_config or {}}))
     is_main = jax.process_index() == 0
-    if is_main:
-        _check_config(workdir, full_cfg)
 
     samples_per_step = cfg.batch_size * cfg.optim.accum_steps
     steps_per_epoch = len(task.data) // samples_per_step
@@ -229,15 +240,18 @@ def train(
         best_mode=cfg.best_mode,
         asynchronous=cfg.async_checkpointing,
     )
-    start = ckpt.latest_step() or 0
-    if start:
-        state = {"params": params, "rest": rest, "opt_state": opt_state, "key": key_data}
-        state, meta = ckpt.restore(start, state)
-        params, rest, opt_state, key_data = state["params"], state["rest"], state["opt_state"], state["key"]
-        if int(meta["step"]) != start:
-            raise ValueError(f"checkpoint {start} records step {meta['step']}")
-        if _without_cosmetic(meta["config"]) != _without_cosmetic(full_cfg):
-            raise ValueError(f"checkpoint {start} in {workdir} was written with a different config")
+    def belongs(step: int, meta: dict[str, Any]) -> None:
+        if int(meta.get("step", -1)) != step:
+            raise ValueError(f"checkpoint {step} in {workdir} records step {meta.get('step')}")
+        if _without_cosmetic(meta.get("config", {})) != _without_cosmetic(full_cfg):
+            raise ValueError(f"checkpoint {step} in {workdir} was written with a different config")
+
+    state = {"params": params, "rest": rest, "opt_state": opt_state, "key": key_data}
+    found, state, _, skipped = ckpt.restore_newest(state, belongs)
+    params, rest, opt_state, key_data = state["params"], state["rest"], state["opt_state"], state["key"]
+    start = found or 0
+    if is_main:
+        _check_config(workdir, full_cfg, resuming=found is not None)
     key = jax.random.wrap_key_data(key_data)
 
     step_fn = make_train_step(graphdef, task.loss_fn, optimizer, schedule, accum_steps=cfg.optim.accum_steps, mesh=mesh)
@@ -245,6 +259,11 @@ def train(
     logger = RunLogger(
         workdir, total_steps=total, start_step=start, progress=cfg.progress, tensorboard=cfg.tensorboard, enabled=is_main
     )
+    for step, why in skipped:
+        note = f"checkpoint {step} does not read back ({why}); set aside in {ckpt.directory}-skipped/{step}"
+        logger.log_event(start, {"skipped_checkpoint": step, "reason": why})
+        if is_main:
+            print(f"resume: {note}; resuming from {f'checkpoint {start}' if found else 'the start'}", file=sys.stderr)
     prefetch = Prefetcher(lambda s: _host_batch(task.data, cfg, s, rows), range(start, total), cfg.prefetch)
     last: dict[str, float] = {}
     t_last, steps_since = time.perf_counter(), 0

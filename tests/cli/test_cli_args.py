@@ -159,13 +159,27 @@ def test_bad_inputs_give_one_line_and_exit_status(tmp_path, capsys, monkeypatch)
     assert not (tmp_path / "r").exists() and not (tmp_path / "e").exists()  # nothing ran
 
 
-def test_parse_errors_exit_2(capsys):
-    assert main(["report"]) == 2  # missing positional: tyro's message
-    assert main(["render", "--out", "x", "--no-such-flag"]) == 2
-    assert main(["bench", "nets", "--dtype", "float16"]) == 2
-    assert main(["convert", "--input", "X", "--output", "Y", "--preset", "LOFTR_SFM"]) == 2  # choices are lower-case
+def test_parse_errors_exit_2_with_one_line(capsys, monkeypatch):
+    """tyro's error panel becomes one line naming the flag and the problem, with the help hint."""
+    monkeypatch.delenv("ONEPOSE_DEBUG", raising=False)
+    cases = [
+        (["report"], "onepose report: error: ", "(see onepose report --help)"),  # missing positional
+        (["render", "--out", "x", "--no-such-flag"], "onepose render: error: ", "Unrecognized options: --no-such-flag"),
+        (["render", "--out", "x", "--frames", "abc"], "onepose render: error: ", "Error parsing --frames"),
+        (["bench", "nets", "--dtype", "float16"], "onepose bench: error: ", "--dtype"),
+        (["convert", "--input", "X", "--output", "Y", "--preset", "LOFTR_SFM"], "onepose convert: error: ",
+         "--preset"),  # choices are lower-case
+        (["train", "loftr", "--lr", "x"], "onepose train: error: ", "Error parsing --lr"),
+    ]
+    for argv, start, words in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith(start) and words in err, (argv, err)
+        assert len(err.strip().splitlines()) == 1 and not set("│╭╰─") & set(err), (argv, err)
     assert main(["nosuch"]) == 2
     assert "unknown command 'nosuch'" in capsys.readouterr().err
+    assert main(["render", "--help"]) == 0
+    assert "usage: onepose render" in capsys.readouterr().out
 
 
 def test_debug_shows_the_traceback(tmp_path, capsys, monkeypatch):

@@ -15,7 +15,7 @@ from onepose_jax.data.render import Renderer
 from onepose_jax.data.scenes import BACKDROP_PHOTOS, HELDOUT_BACKDROPS
 from onepose_jax.data.synth import DEPTH_SCALE, PRESETS, load_bundled, render_capture
 
-TINY = replace(PRESETS["tiny"], frames=3, occluder_test=False)
+TINY = replace(PRESETS["tiny"], frames=3, test_frames=None, occluder_test=False)
 
 
 def render_cli(argv: list[str]) -> int:
@@ -138,6 +138,20 @@ def test_bundled_set_definition():
     assert len({o.dir_name for o in bundle.objects}) == len(bundle.objects)
     with pytest.raises(FileNotFoundError, match="no bundled set"):
         load_bundled("nope")
+
+
+def test_tiny_preset_gives_training_pairs(tmp_path):
+    """`render --preset tiny` is offered for quick looks and tests: its captures must train (pairs 10-40
+    degrees apart in the reference sequence) and evaluate (a test sequence)."""
+    from onepose_jax.eval.view_pairs import PairConfig, ViewPairs
+
+    spec = next(o.spec for o in load_bundled().objects if o.spec.name == "cereal")
+    out = tmp_path / "0002-cereal"
+    render_capture(spec, out, seed=0, config=PRESETS["tiny"])
+    obj = op.read_object(out)
+    assert [len(op.read_sequence(p)) for p in obj.sequence_dirs] == [12, 4]
+    pairs = ViewPairs([obj.sequence_dirs[0]], PairConfig(size=64, max_deg=40.0))
+    assert len(pairs.candidates) >= 12  # every view has a neighbour 30 degrees on
 
 
 def test_cli_renders_and_reader_accepts(tmp_path, capsys):

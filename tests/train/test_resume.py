@@ -7,6 +7,7 @@ tests start in a subprocess.
 import dataclasses
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -213,7 +214,7 @@ def test_keeps_last_n_and_best(tmp_path):
 def test_restore_with_wrong_layout_names_the_checkpoint(tmp_path):
     ck = Checkpointer(tmp_path / "ck", keep_last=1, asynchronous=False)
     ck.save(1, {"w": jnp.zeros(3)}, {"step": 1}, None)
-    with pytest.raises(ValueError, match="does not match"):
+    with pytest.raises(ValueError, match="cannot be restored"):
         ck.restore(1, {"w": jnp.zeros(3), "extra": jnp.zeros(2)})
     ck.close()
 
@@ -231,6 +232,96 @@ def test_resume_with_other_config_is_refused(tmp_path):
     (tmp_path / "config.json").unlink()
     with pytest.raises(ValueError, match="checkpoint 6 .* different config"):
         train(Net(nnx.Rngs(0)), Task(loss_fn, data), dataclasses.replace(cfg, seed=4))
+
+
+
+def _quick_config(workdir) -> TrainConfig:
+    """12 steps, a checkpoint every 3, the last three kept, no validation: seconds, in-process."""
+    return dataclasses.replace(run_config(str(workdir)), epochs=2, val_every=0, best_metric=None, keep_last=3)
+
+
+def _final(res) -> dict[str, np.ndarray]:
+    return {jax.tree_util.keystr(k): np.asarray(v) for k, v in jax.tree_util.tree_leaves_with_path((res.params, res.rest))}
+
+
+def _damage(step_dir: Path, part: str) -> None:
+    if part == "arrays":  # every array file cut to half its length (a disk that filled mid-write, a bad copy)
+        for f in [p for p in (step_dir / "state").rglob("*") if p.is_file() and p.parent.name == "d"]:
+            f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+    else:  # the JSON meta truncated
+        f = step_dir / "meta" / "metadata"
+        f.write_text(f.read_text()[:10])
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    work = tmp_path_factory.mktemp("quick")
+    return _final(train(Net(nnx.Rngs(0)), Task(loss_fn, Data()), _quick_config(work)))
+
+
+@pytest.mark.parametrize("part", ["arrays", "meta"])
+def test_resume_skips_a_damaged_newest_checkpoint(tmp_path, quick_run, capsys, part):
+    """The newest checkpoint does not read back: resume falls back to the previous kept one, says which it
+    skipped and why, sets the damaged one aside, and ends exactly where an undamaged run ends."""
+    cfg = _quick_config(tmp_path)
+    train(Net(nnx.Rngs(0)), Task(loss_fn, Data()), cfg)
+    _damage(tmp_path / "checkpoints" / "12", part)
+    capsys.readouterr()
+    res = train(Net(nnx.Rngs(0)), Task(loss_fn, Data()), cfg)
+    err = capsys.readouterr().err
+    assert res.start_step == 9 and res.step == 12
+    assert "checkpoint 12 does not read back" in err and "resuming from checkpoint 9" in err, err
+    assert (tmp_path / "checkpoints-skipped" / "12").is_dir()
+    assert sorted(int(p.name) for p in (tmp_path / "checkpoints").iterdir() if p.name.isdigit()) == [6, 9, 12]
+    events = [json.loads(s) for s in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [e["skipped_checkpoint"] for e in events if "skipped_checkpoint" in e] == [12]
+    final = _final(res)
+    for name, value in quick_run.items():
+        np.testing.assert_array_equal(final[name], value, err_msg=name)
+
+
+def test_resume_with_no_readable_checkpoint_names_each(tmp_path):
+    cfg = _quick_config(tmp_path)
+    train(Net(nnx.Rngs(0)), Task(loss_fn, Data()), cfg)
+    for step in (6, 9, 12):
+        _damage(tmp_path / "checkpoints" / str(step), "meta" if step == 9 else "arrays")
+    with pytest.raises(ValueError, match=r"no checkpoint in .* reads back \(checkpoint 12: .*; checkpoint 9: meta "
+                                         r"unreadable.*; checkpoint 6: .*\); remove the folder"):
+        train(Net(nnx.Rngs(0)), Task(loss_fn, Data()), cfg)
+
+
+def test_a_failed_start_does_not_block_its_corrected_rerun(tmp_path):
+    """config.json of a start that failed before its first checkpoint (here: its data failed to load) is
+    replaced by the corrected command's; once checkpoints exist, a different config is still refused."""
+
+    class Broken(Data):
+        def load(self, indices, seeds):
+            raise OSError("capture unreadable")
+
+    cfg = _quick_config(tmp_path)
+    with pytest.raises(RuntimeError, match="data loading failed .* capture unreadable"):
+        train(Net(nnx.Rngs(0)), Task(loss_fn, Broken()), dataclasses.replace(cfg, batch_size=2))
+    assert (tmp_path / "config.json").exists() and not any((tmp_path / "checkpoints").glob("[0-9]*"))
+    res = train(Net(nnx.Rngs(0)), Task(loss_fn, Data()), cfg)
+    assert res.start_step == 0 and res.step == 12
+    assert json.loads((tmp_path / "config.json").read_text())["train"]["fields"]["batch_size"] == 4
+    with pytest.raises(ValueError, match="different config"):
+        train(Net(nnx.Rngs(0)), Task(loss_fn, Data()), dataclasses.replace(cfg, batch_size=2))
+
+
+def test_a_moved_run_folder_resumes(tmp_path, quick_run):
+    first = tmp_path / "first"
+    cfg = _quick_config(first)
+    train(Net(nnx.Rngs(0)), Task(loss_fn, Data()), cfg)
+    shutil.rmtree(first / "checkpoints" / "12")
+    moved = tmp_path / "elsewhere" / "run"
+    moved.parent.mkdir()
+    os.replace(first, moved)
+    res = train(Net(nnx.Rngs(0)), Task(loss_fn, Data()), dataclasses.replace(cfg, workdir=str(moved)))
+    assert res.start_step == 9
+    final = _final(res)
+    for name, value in quick_run.items():
+        np.testing.assert_array_equal(final[name], value, err_msg=name)
 
 
 if __name__ == "__main__":
