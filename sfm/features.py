@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import functools
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
@@ -30,6 +31,11 @@ def backbone_maps(loftr: nnx.Module, images: Float[np.ndarray, "R H W"]) -> tupl
     return np.asarray(coarse), np.asarray(fine)
 
 
+@functools.partial(jax.jit, static_argnums=3)
+def _sample_both(coarse, fine, xy, image_hw):
+    return sample_nearest(coarse, xy, image_hw), sample_bilinear(fine, xy, image_hw)
+
+
 def average_features(
     coarse: Float[np.ndarray, "R hc wc Cc"],
     fine: Float[np.ndarray, "R hf wf Cf"],
@@ -52,8 +58,12 @@ def average_features(
     count = np.bincount(obs_point, minlength=num_points)
     for r in np.unique(obs_frame):
         rows = obs_frame == r
-        xy = jnp.asarray(obs_xy[rows])
-        np.add.at(sum_c, obs_point[rows], np.asarray(sample_nearest(jnp.asarray(coarse[r]), xy, image_hw)))
-        np.add.at(sum_f, obs_point[rows], np.asarray(sample_bilinear(jnp.asarray(fine[r]), xy, image_hw)))
+        k = int(rows.sum())
+        # rows padded to a power of two: a few compiled samplers serve every frame and object
+        xy = np.zeros((max(64, 1 << (k - 1).bit_length()), 2), np.float32)
+        xy[:k] = obs_xy[rows]
+        c, f = _sample_both(jnp.asarray(coarse[r]), jnp.asarray(fine[r]), jnp.asarray(xy), tuple(image_hw))
+        np.add.at(sum_c, obs_point[rows], np.asarray(c)[:k])
+        np.add.at(sum_f, obs_point[rows], np.asarray(f)[:k])
     n = np.maximum(count, 1)[:, None]
     return (sum_c / n).astype(np.float32), (sum_f / n).astype(np.float32), count

@@ -1,0 +1,86 @@
+"""`onepose reconstruct`: the keypoint-free SfM of a reference capture into an object model (docs/sfm.md).
+
+    onepose reconstruct CAPTURE_OBJECT_DIR --out MODEL_DIR [--sequences 0 ...] [--weights W] [--down-ratio 5]
+
+Writes MODEL_DIR/object_model/ (points, features, tracks, provenance), model_refined.ply, model_coarse.ply, the
+COLMAP work folder and report.json; a killed run resumes from its last finished stage (`--force` redoes all).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from onepose_jax.cli._args import UsageError, check_weights, parse
+from tyro.conf import Positional
+
+COMMAND = "reconstruct"
+HELP = "keypoint-free SfM: a reference capture (OnePose layout) -> an object model and its point clouds"
+
+
+@dataclass(frozen=True)
+class ReconstructArgs:
+    """Reconstruct an object from its reference sequence(s) with known poses (SPEC 2): LoFTR coarse matches,
+    COLMAP triangulation with the poses fixed, fine-matching track refinement and a depth-only LM solve."""
+
+    capture: Positional[Path]
+    """object folder in the OnePose layout (color/, intrin_ba/, poses_ba/ per sequence, box3d_corners.txt)"""
+    out: Path = Path("out/model")
+    """model folder to write"""
+    sequences: tuple[int, ...] = (0,)
+    """indices of the object's sequences to use (natural order; default: the first)"""
+    weights: Path | None = None
+    """LoFTR checkpoint folder (`onepose convert`, `onepose train export`; None: the shipped loftr_sfm_tiny)"""
+    down_ratio: int = 5
+    """keep every n-th image (the reference's 5)"""
+    covis_num: int = 10
+    """pairs per image (SPEC 2.1)"""
+    every_neighbour: bool = False
+    """pair each image with its nearest valid views (short captures) instead of the reference's partition"""
+    verification: Literal["colmap", "known-poses"] = "colmap"
+    """two-view verification: COLMAP's RANSAC (the reference's) or the epipolar test under the known poses"""
+    no_refine: bool = False
+    """skip the fine matching and depth solve (the coarse model only)"""
+    force: bool = False
+    """redo every stage even when its output is there"""
+    no_progress: bool = False
+    """no progress bars"""
+
+
+def parse_args(argv: list[str]) -> ReconstructArgs:
+    return parse(ReconstructArgs, argv, prog="onepose reconstruct")
+
+
+def run(argv: list[str]) -> int:
+    args = parse_args(argv)
+    if args.down_ratio < 1:
+        raise UsageError(f"--down-ratio must be >= 1, got {args.down_ratio}")
+    if args.covis_num < 1:
+        raise UsageError(f"--covis-num must be >= 1, got {args.covis_num}")
+    if not (args.capture / "box3d_corners.txt").is_file():
+        raise FileNotFoundError(f"{args.capture}: not an object folder of the OnePose layout (no box3d_corners.txt)")
+    if args.out.exists() and not args.out.is_dir():
+        raise UsageError(f"--out {args.out} is a file")
+    check_weights(args.weights)
+    from onepose_jax.eval.match_eval import load_loftr_model
+    from onepose_jax.nets.checkpoint import checkpoint_sha256
+    from onepose_jax.nets.pretrained import weights_path
+    from onepose_jax.sfm.reconstruct import ReconstructConfig, read_capture, reconstruct
+
+    config = ReconstructConfig(sequences=args.sequences, down_ratio=args.down_ratio, covis_num=args.covis_num,
+                               every_neighbour=args.every_neighbour, verification=args.verification,
+                               refine=not args.no_refine)
+    read_capture(args.capture, config)  # the capture is checked before a network loads
+    model, _ = load_loftr_model(args.weights)
+    folder = args.weights if args.weights is not None else weights_path("loftr_sfm_tiny")
+    weights_id = f"{folder.name}@sha256:{checkpoint_sha256(folder)}"
+    obj, report = reconstruct(args.capture, args.out, model, config, weights_id=weights_id, force=args.force,
+                              progress=not args.no_progress)
+    st = report["stages"]
+    print(f"{args.capture.name}: {report['frames']} frames, {st['pairs']['count']} pairs, "
+          f"{st['coarse']['matches']} coarse matches, {st['triangulate']['points']} triangulated -> "
+          f"{obj.num_points} points in {report['seconds']:.1f} s")
+    print(f"wrote {args.out / 'object_model'}, {args.out / 'model_refined.ply'}, {args.out / 'model_coarse.ply'}, "
+          f"{args.out / 'report.json'}")
+    return 0

@@ -1,0 +1,158 @@
+"""Track refinement (SPEC 2.4): greedy reference nodes, multi-view fine matching with LoFTR's refine mode, the
+depth-only solve, and the update of points and observations.
+
+Observation rows (`obs_point`, `obs_image`, `obs_kp`) index the images' keypoint lists, as `sfm.triangulate`
+returns them.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+
+import numpy as np
+from onepose_jax.sfm.depth_solve import DepthSolveConfig, DepthSolution, Tracks, bucket, solve_depths
+
+
+def greedy_reference_nodes(num_keypoints: list[int], obs_point: np.ndarray, obs_image: np.ndarray,
+                           obs_kp: np.ndarray) -> np.ndarray:
+    """The reference observation (a row of the observation arrays) of every point `[P]`.
+
+    The reference's `get_keyframes_greedy`: repeatedly take the image with the most free registered keypoints
+    (a stable sort, descending, of the images in their current order, initially by index), make each of its free
+    keypoints the reference of its point, and mark the point's other observations as taken; until every point
+    has a reference.
+    """
+    obs_point, obs_image, obs_kp = (np.asarray(a, np.int64) for a in (obs_point, obs_image, obs_kp))
+    num_points = int(obs_point.max()) + 1 if obs_point.size else 0
+    free = [np.zeros(n, bool) for n in num_keypoints]
+    row_of = [dict() for _ in num_keypoints]
+    for r, (img, kp) in enumerate(zip(obs_image.tolist(), obs_kp.tolist(), strict=True)):
+        free[img][kp] = True
+        row_of[img][kp] = r
+    rows_of_point = [[] for _ in range(num_points)]
+    for r, p in enumerate(obs_point.tolist()):
+        rows_of_point[p].append(r)
+    ref = np.full(num_points, -1, np.int64)
+    order = list(range(len(num_keypoints)))
+    counts = [int(f.sum()) for f in free]
+    left = num_points
+    while left:
+        order.sort(key=lambda i: -counts[i])  # list.sort is stable
+        key = order.pop(0)
+        for kp in np.nonzero(free[key])[0].tolist():
+            r = row_of[key][kp]
+            p = obs_point[r]
+            ref[p] = r
+            left -= 1
+            for other in rows_of_point[p]:
+                if other != r:
+                    free[obs_image[other]][obs_kp[other]] = False
+        free[key][:] = False
+        counts = [int(f.sum()) for f in free]
+        if not order and left:
+            raise RuntimeError("greedy reference nodes: images exhausted with points left (inconsistent tracks)")
+    return ref
+
+
+@functools.cache
+def _jitted_refine():
+    from flax import nnx
+
+    @nnx.jit
+    def run(model, image0, image1, k0, k1):
+        out = model.refine(image0, image1, k0, k1)
+        return out.mkpts1_f
+
+    return run
+
+
+def fine_match_tracks(loftr, images: np.ndarray, keypoints: list[np.ndarray], obs_point, obs_image, obs_kp,
+                      ref_row: np.ndarray, *, buckets: tuple[int, ...] = (128, 512, 2048),
+                      progress: Callable[[int], None] | None = None) -> np.ndarray:
+    """The fine-matched pixel of every non-reference observation `[M, 2]` (reference rows: their own pixel).
+
+    For each reference image and each other image sharing tracks with it, LoFTR's refine mode (window 9)
+    moves the other image's keypoint (COLMAP's pixel, grid + 0.5) around the reference keypoint; the pairs'
+    points are padded to a bucket size so that every pair reuses one compiled program.
+    """
+    import jax.numpy as jnp
+
+    obs_point, obs_image, obs_kp = (np.asarray(a, np.int64) for a in (obs_point, obs_image, obs_kp))
+    xy = np.stack([np.asarray(keypoints[i][k], np.float64) for i, k in zip(obs_image, obs_kp, strict=True)]) + 0.5 \
+        if len(obs_point) else np.zeros((0, 2))
+    target = xy.copy()
+    ref_of_row = ref_row[obs_point]
+    others = np.nonzero(ref_of_row != np.arange(len(obs_point)))[0]
+    groups: dict[tuple[int, int], list[int]] = {}
+    for r in others.tolist():
+        groups.setdefault((int(obs_image[ref_of_row[r]]), int(obs_image[r])), []).append(r)
+    run = _jitted_refine()
+    loftr.eval()
+    for (a, b), rows in groups.items():
+        rows = np.asarray(rows)
+        for start in range(0, len(rows), max(buckets)):
+            chunk = rows[start:start + max(buckets)]
+            m = bucket(len(chunk), buckets)
+            k0 = np.zeros((1, m, 2), np.float32)
+            k1 = np.zeros((1, m, 2), np.float32)
+            k0[0, :len(chunk)] = xy[ref_of_row[chunk]]
+            k1[0, :len(chunk)] = xy[chunk]
+            out = run(loftr, jnp.asarray(images[a][None, ..., None]), jnp.asarray(images[b][None, ..., None]),
+                      jnp.asarray(k0), jnp.asarray(k1))
+            target[chunk] = np.asarray(out[0, :len(chunk)], np.float64)
+        if progress is not None:
+            progress(1)
+    return target
+
+
+def refine_depths(points: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray, obs_point, obs_image, obs_xy_ref: np.ndarray,
+                  target_xy: np.ndarray, ref_row: np.ndarray, config: DepthSolveConfig = DepthSolveConfig()
+                  ) -> tuple[np.ndarray, DepthSolution]:
+    """The depth-only solve of every track and the refined points `[P, 3]` (object frame).
+
+    obs_xy_ref [M, 2]: each observation's COLMAP pixel (the reference rows' pixels anchor the rays); target_xy
+    [M, 2]: the fine-matched pixels of the other rows. The starting depth is the COLMAP point's z in the
+    reference camera. Tracks whose solve did not converge keep their last iterate (status in the solution).
+    """
+    from onepose_jax.ops.geometry import transform_points
+
+    obs_point, obs_image = np.asarray(obs_point, np.int64), np.asarray(obs_image, np.int64)
+    n = len(points)
+    if n == 0:
+        return np.zeros((0, 3)), solve_depths(Tracks(*(np.zeros((0,) + s) for s in
+                                                       ((2,), (3, 3), (4, 4), (1, 2), (1, 3, 3), (1, 4, 4), (1,), ()))))
+    lengths = np.bincount(obs_point, minlength=n)
+    j = max(int(lengths.max()) - 1, 1)
+    tgt = np.zeros((n, j, 2))
+    Ks = np.broadcast_to(np.eye(3), (n, j, 3, 3)).copy()
+    Ts = np.broadcast_to(np.eye(4), (n, j, 4, 4)).copy()
+    valid = np.zeros((n, j), bool)
+    fill = np.zeros(n, np.int64)
+    for r in np.nonzero(ref_row[obs_point] != np.arange(len(obs_point)))[0].tolist():
+        p = obs_point[r]
+        c = fill[p]
+        tgt[p, c], Ks[p, c], Ts[p, c], valid[p, c] = target_xy[r], K[obs_image[r]], T_cam_obj[obs_image[r]], True
+        fill[p] += 1
+    ref_img = obs_image[ref_row]
+    z0 = transform_points(T_cam_obj[ref_img], points[:, None, :])[:, 0, 2]
+    tracks = Tracks(obs_xy_ref[ref_row], K[ref_img], T_cam_obj[ref_img], tgt, Ks, Ts, valid, z0)
+    sol = solve_depths(tracks, config)
+    import jax
+    import jax.numpy as jnp
+    from onepose_jax.sfm.depth_solve import point_on_ray
+
+    with jax.enable_x64(True):
+        refined = np.asarray(point_on_ray(jnp.asarray(tracks.ref_xy), jnp.asarray(tracks.K_ref),
+                                          jnp.asarray(tracks.T_ref), jnp.asarray(sol.depth)))
+    return refined, sol
+
+
+def reproject_observations(points: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray, obs_point, obs_image) -> np.ndarray:
+    """Every observation's pixel `[M, 2]`: the reprojection of its point, with the reference's 1e-4 guard."""
+    from onepose_jax.ops.geometry import project, transform_points
+
+    obs_point, obs_image = np.asarray(obs_point, np.int64), np.asarray(obs_image, np.int64)
+    cam = transform_points(T_cam_obj[obs_image], points[obs_point][:, None, :])
+    uv, _ = project(K[obs_image], cam, z_eps=1e-4)
+    return uv[:, 0]
