@@ -61,7 +61,8 @@ def cereal_capture(tmp_path_factory) -> Path:
     from onepose_jax.data.synth import PRESETS, load_bundled, render_capture
 
     spec = next(o.spec for o in load_bundled().objects if o.spec.name == "cereal")
-    cfg = dataclasses.replace(PRESETS["tiny"], frames=16, full_size=(200, 150), crop_size=96, degrade=0.0)
+    cfg = dataclasses.replace(PRESETS["tiny"], frames=16, test_frames=None, full_size=(200, 150), crop_size=96,
+                              degrade=0.0)
     out = tmp_path_factory.mktemp("cap") / "0002-cereal"
     render_capture(spec, out, seed=3, config=cfg)
     return out

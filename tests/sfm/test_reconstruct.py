@@ -1,0 +1,136 @@
+"""`onepose reconstruct` end to end on a small rendered object: a model whose points lie on the true surface, the
+files the docs promise, stages skipped on rerun (a killed run resumes), and bad captures named in one line."""
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pytest
+from onepose_jax.cli.main import main
+from onepose_jax.sfm.object_model import ObjectModel
+
+ARGS = ["--down-ratio", "1", "--covis-num", "3", "--every-neighbour", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def small_capture(tmp_path_factory):
+    """8 reference views 45 degrees apart of 'cereal' at 128 px (and its rendered depth, to check the points)."""
+    from onepose_jax.data.synth import PRESETS, load_bundled, render_capture
+
+    spec = next(o.spec for o in load_bundled().objects if o.spec.name == "cereal")
+    cfg = dataclasses.replace(PRESETS["tiny"], frames=8, test_frames=2, crop_size=128, full_size=(160, 128))
+    out = tmp_path_factory.mktemp("sfm") / "0002-cereal"
+    render_capture(spec, out, seed=1, config=cfg)
+    return out
+
+
+@pytest.fixture(scope="module")
+def reconstructed(small_capture, tmp_path_factory):
+    out = tmp_path_factory.mktemp("model") / "cereal"
+    assert main(["reconstruct", str(small_capture), "--out", str(out), *ARGS]) == 0
+    return out
+
+
+def _surface_distance(points, capture):
+    """Distance of each point to the nearest point of the rendered depth of the first reference view's
+    neighbourhood: every reference frame's depth back-projected into the object frame."""
+    from onepose_jax.data.views import RenderedViews
+    from onepose_jax.ops.geometry import backproject, invert, transform_points
+    from scipy.spatial import cKDTree
+
+    views = RenderedViews([capture])
+    surface = []
+    for i in range(len(views.sequences[0])):
+        v = views.view(0, i, 128)
+        ys, xs = np.nonzero(v["depth"] > 0)
+        cam = backproject(v["K"], np.stack([xs, ys], 1).astype(np.float64), v["depth"][ys, xs].astype(np.float64))
+        surface.append(transform_points(invert(v["T_cam_obj"]), cam))
+    return cKDTree(np.concatenate(surface)).query(points)[0]
+
+
+def test_reconstruct_writes_a_model_on_the_surface(reconstructed, small_capture):
+    report = json.loads((reconstructed / "report.json").read_text())
+    model = ObjectModel.load(reconstructed / "object_model")
+    assert model.num_points == report["points"] > 20
+    assert model.desc_coarse.shape == (model.num_points, 96) and model.desc_fine.shape == (model.num_points, 32)
+    assert (model.track_lengths >= 2).all()
+    assert model.provenance["source"] == "sfm" and "sha256:" in model.provenance["weights"]
+    for name in ("model_refined.ply", "model_coarse.ply"):
+        head = (reconstructed / name).read_text().splitlines()
+        assert head[0] == "ply" and any(line.startswith("element vertex") for line in head[:4])
+    n_ply = int(next(s for s in (reconstructed / "model_refined.ply").read_text().splitlines()
+                     if s.startswith("element vertex")).split()[-1])
+    assert n_ply == model.num_points
+    assert (reconstructed / "colmap" / "coarse_work" / "model").is_dir()
+    assert set(report["stages"]) >= {"pairs", "coarse", "keypoints", "triangulate", "fine", "depth", "model"}
+    # on the true surface: 128 px crops of a ~20 cm object are ~2 mm per pixel; a grid keypoint is off by up to
+    # 4 px, so most points lie within a few mm of the surface and hardly any beyond 2 cm (a wrong pose
+    # convention, axis swap or depth scale puts them decimetres off)
+    d = _surface_distance(model.points, small_capture)
+    assert np.median(d) < 0.006 and np.mean(d < 0.02) > 0.9, (np.median(d), np.mean(d < 0.02))
+
+
+def test_a_rerun_skips_finished_stages_and_gives_the_same_model(reconstructed, small_capture, tmp_path, capsys):
+    """A killed run leaves its finished stages: here the last two are removed (as a kill during the depth solve
+    leaves it) and the rerun redoes only those, to the same model."""
+    work = tmp_path / "again"
+    shutil.copytree(reconstructed, work)
+    (work / "stages" / "depth.npz").unlink()
+    shutil.rmtree(work / "object_model")
+    assert main(["reconstruct", str(small_capture), "--out", str(work), *ARGS]) == 0
+    stages = json.loads((work / "report.json").read_text())["stages"]
+    assert all(stages[s]["skipped"] for s in ("pairs", "coarse", "keypoints", "triangulate", "fine"))
+    assert not stages["depth"]["skipped"]
+    a, b = ObjectModel.load(reconstructed / "object_model"), ObjectModel.load(work / "object_model")
+    np.testing.assert_array_equal(a.points, b.points)
+    np.testing.assert_array_equal(a.desc_coarse, b.desc_coarse)
+    np.testing.assert_array_equal(a.track_start, b.track_start)
+
+
+def test_refinement_moves_points_by_subpixel_amounts(reconstructed):
+    """The depth solve moves points along their rays by at most a few pixels' worth (the fine window is +-8 px),
+    and most tracks converge."""
+    with np.load(reconstructed / "stages" / "depth.npz") as z:
+        status, cost0, cost = z["status"], z["cost0"], z["cost"]
+    with np.load(reconstructed / "stages" / "triangulate.npz") as z:
+        coarse = z["points"]
+    with np.load(reconstructed / "stages" / "depth.npz") as z:
+        refined = z["points"]
+    assert np.mean(status == 0) > 0.5
+    assert np.median(cost) <= np.median(cost0)  # the solve lowers the reprojection cost to the fine matches
+    assert np.median(np.linalg.norm(refined - coarse, axis=1)) < 0.02
+
+
+def _damage_box(obj):
+    np.savetxt(obj / "box3d_corners.txt", np.loadtxt(obj / "box3d_corners.txt") + 10.0)
+
+
+def _scale_pose(obj):
+    seq = sorted(p for p in obj.iterdir() if (p / "color").is_dir())[0]
+    f = sorted((seq / "poses_ba").iterdir())[0]
+    T = np.loadtxt(f)
+    T[:3, :3] *= 1.2
+    np.savetxt(f, T)
+
+
+@pytest.mark.parametrize("case,extra,damage,words", [
+    ("too few frames", ["--down-ratio", "8"], None, "needs at least 2"),
+    ("no such sequence", ["--sequences", "5"], None, "no sequence 5"),
+    ("box holding no point", [], _damage_box, "no point lies in the box"),
+    ("non-rigid pose", [], _scale_pose, "poses_ba"),
+], ids=lambda v: v if isinstance(v, str) else "")
+def test_bad_captures_get_one_line(small_capture, reconstructed, tmp_path, capsys, monkeypatch, case, extra, damage,
+                                   words):
+    monkeypatch.delenv("ONEPOSE_DEBUG", raising=False)
+    cap = tmp_path / "cap"
+    shutil.copytree(small_capture, cap)
+    if damage is not None:
+        damage(cap)
+    out = tmp_path / "model"
+    if damage is _damage_box:  # the stages before the model are those of the good run: only the box differs
+        shutil.copytree(reconstructed, out)
+    argv = ["reconstruct", str(cap), "--out", str(out), *ARGS, *extra]
+    assert main(argv) == 1, case
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("onepose reconstruct: error: ") and words in lines[0], lines
