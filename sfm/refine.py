@@ -11,7 +11,7 @@ import functools
 from collections.abc import Callable
 
 import numpy as np
-from onepose_jax.sfm.depth_solve import DepthSolveConfig, DepthSolution, Tracks, bucket, solve_depths
+from onepose_jax.sfm.depth_solve import DepthSolution, DepthSolveConfig, Tracks, bucket, solve_depths
 
 
 def greedy_reference_nodes(num_keypoints: list[int], obs_point: np.ndarray, obs_image: np.ndarray,
@@ -107,7 +107,7 @@ def fine_match_tracks(loftr, images: np.ndarray, keypoints: list[np.ndarray], ob
 
 
 def refine_depths(points: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray, obs_point, obs_image, obs_xy_ref: np.ndarray,
-                  target_xy: np.ndarray, ref_row: np.ndarray, config: DepthSolveConfig = DepthSolveConfig()
+                  target_xy: np.ndarray, ref_row: np.ndarray, config: DepthSolveConfig | None = None
                   ) -> tuple[np.ndarray, DepthSolution]:
     """The depth-only solve of every track and the refined points `[P, 3]` (object frame).
 
@@ -137,7 +137,7 @@ def refine_depths(points: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray, obs_
     ref_img = obs_image[ref_row]
     z0 = transform_points(T_cam_obj[ref_img], points[:, None, :])[:, 0, 2]
     tracks = Tracks(obs_xy_ref[ref_row], K[ref_img], T_cam_obj[ref_img], tgt, Ks, Ts, valid, z0)
-    sol = solve_depths(tracks, config)
+    sol = solve_depths(tracks, DepthSolveConfig() if config is None else config)
     import jax
     import jax.numpy as jnp
     from onepose_jax.sfm.depth_solve import point_on_ray

@@ -7,7 +7,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from onepose_jax.ops.geometry import project, project_points, transform_points
-from onepose_jax.sfm.depth_solve import DepthSolveConfig, Tracks, point_on_ray, residuals, solve_depths, solve_depths_jax
+from onepose_jax.sfm.depth_solve import (
+    DepthSolveConfig,
+    Tracks,
+    point_on_ray,
+    residuals,
+    solve_depths,
+    solve_depths_jax,
+)
 
 
 def _look_at(c):
@@ -61,7 +68,7 @@ def test_reaches_the_optimum_of_scipy_least_squares(solver):
         for i in range(len(sol.depth)):
             track = tuple(jnp.asarray(np.asarray(f[i])) for f in (tr.ref_xy, tr.K_ref, tr.T_ref, tr.target_xy, tr.K,
                                                                   tr.T_cam_obj, tr.valid))
-            fun = lambda d: np.asarray(res(jnp.float64(d[0]), track)).ravel()  # noqa: E731
+            fun = lambda d, track=track: np.asarray(res(jnp.float64(d[0]), track)).ravel()  # noqa: E731
             ref = least_squares(fun, [float(tr.depth0[i])], method="lm", xtol=1e-14, ftol=1e-14, gtol=1e-14)
             # a scalar, smooth problem: both solvers at the same stationary point to float64 round-off scale
             assert abs(sol.depth[i] - ref.x[0]) < 1e-9 * ref.x[0], (i, sol.depth[i], ref.x[0])
