@@ -72,7 +72,7 @@ class ReconstructConfig:
 
 @dataclass(frozen=True)
 class Capture:
-    """The reference images of one object: names ('<sequence>/<frame>'), grayscale crops [N, S, S] in [0, 1],
+    """The reference images of one object: names ('<sequence>/color/<file>', relative to the object), grayscale crops [N, S, S] in [0, 1],
     K [N, 3, 3], T_cam_obj [N, 4, 4], sequence index [N], box corners [8, 3]."""
 
     path: Path
@@ -103,7 +103,7 @@ def read_capture(obj_dir: str | Path, config: ReconstructConfig) -> Capture:
                                    f"{images[0].shape[1]}x{images[0].shape[0]} (crops must share one size)")
             if img.shape[0] % 8 or img.shape[1] % 8:
                 raise CaptureError(f"{seq.image_paths[k]}: image sides must be multiples of 8, got {img.shape}")
-            names.append(f"{seq.path.name}/{seq.names[k]}")
+            names.append(seq.image_paths[k].relative_to(obj.path).as_posix())  # <sequence>/color/<file>
             images.append(img)
             Ks.append(seq.K_crop[k])
             Ts.append(seq.T_cam_obj[k])
@@ -172,27 +172,48 @@ def _bar(total: int, desc: str, enabled: bool):
 
 
 def coarse_match_pairs(loftr, images: np.ndarray, pairs: np.ndarray, thr: float | None,
-                       progress: bool = False) -> list[np.ndarray]:
+                       progress: bool = False, batch: int = 4) -> list[np.ndarray]:
     """Coarse-only LoFTR matches [M, 5] (x0, y0, x1, y1, conf: grid points 8 (i % w, i // w), as the
-    reference's coarse mode) of every pair; one jitted program for all pairs (fixed-size outputs)."""
+    reference's coarse mode) of every pair.
+
+    Each image's backbone runs once (`sfm.features.backbone_maps`; eval mode, so a map does not depend on the
+    images batched with it) and is reused for all of its pairs, where the reference recomputes it per pair;
+    pairs then go through the coarse transformer and matching `batch` at a time in one jitted program
+    (fixed-size outputs, the last batch padded).
+    """
     import jax.numpy as jnp
     from flax import nnx
+    from onepose_jax.nets.loftr import BackboneFeatures
+    from onepose_jax.sfm.features import backbone_maps
 
     @nnx.jit
-    def match(model, a, b, thr_):
-        m = model.match_coarse_only(a, b, thr=thr_)
+    def match(model, c0, c1, f0, f1, thr_):
+        feats = BackboneFeatures(c0, c1, f0, f1)
+        stage = model.coarse(feats)
+        m = model.match_coarse(stage.conf_matrix, feats, thr=thr_)
         return m.mkpts0_c, m.mkpts1_c, m.mconf, m.valid
 
     loftr.eval()
     thr_ = jnp.float32(loftr.config.match_coarse.thr if thr is None else thr)
+    coarse_maps, fine_maps = [], []
+    for start in range(0, len(images), 8):
+        c, f = backbone_maps(loftr, images[start:start + 8])
+        coarse_maps.append(c)
+        fine_maps.append(f)
+    coarse_all, fine_all = np.concatenate(coarse_maps), np.concatenate(fine_maps)
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
     out = []
     with _bar(len(pairs), "coarse matching", progress) as bar:
-        for i, j in np.asarray(pairs).tolist():
-            k0, k1, conf, valid = match(loftr, jnp.asarray(images[i][None, ..., None]),
-                                        jnp.asarray(images[j][None, ..., None]), thr_)
-            v = np.asarray(valid[0])
-            out.append(np.c_[np.asarray(k0[0])[v], np.asarray(k1[0])[v], np.asarray(conf[0])[v]].astype(np.float64))
-            bar.update(1)
+        for start in range(0, len(pairs), batch):
+            chunk = pairs[start:start + batch]
+            padded = np.concatenate([chunk, np.repeat(chunk[-1:], batch - len(chunk), 0)])
+            k0, k1, conf, valid = (np.asarray(a) for a in match(
+                loftr, jnp.asarray(coarse_all[padded[:, 0]]), jnp.asarray(coarse_all[padded[:, 1]]),
+                jnp.asarray(fine_all[padded[:, 0]]), jnp.asarray(fine_all[padded[:, 1]]), thr_))
+            for b in range(len(chunk)):
+                v = valid[b]
+                out.append(np.c_[k0[b][v], k1[b][v], conf[b][v]].astype(np.float64))
+            bar.update(len(chunk))
     return out
 
 
@@ -344,7 +365,7 @@ def reconstruct(obj_dir: str | Path, out: str | Path, loftr, config: Reconstruct
         fine_maps.append(f)
     desc_c, desc_f, _ = average_features(np.concatenate(coarse_maps), np.concatenate(fine_maps), obs_point,
                                          obs_image, obs_xy, len(final), tuple(cap.images.shape[1:3]))
-    provenance = {"source": "sfm", "capture": str(cap.path), "weights": weights_id, "config": asdict(config),
+    provenance = {"builder": "sfm", "capture": str(cap.path), "weights": weights_id, "config": asdict(config),
                   "frames": list(cap.names)}
     model = ObjectModel.from_observations(final, desc_c, desc_f, obs_point, obs_image, obs_xy, frames=cap.names,
                                           provenance=provenance)

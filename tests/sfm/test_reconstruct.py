@@ -55,7 +55,7 @@ def test_reconstruct_writes_a_model_on_the_surface(reconstructed, small_capture)
     assert model.num_points == report["points"] > 20
     assert model.desc_coarse.shape == (model.num_points, 96) and model.desc_fine.shape == (model.num_points, 32)
     assert (model.track_lengths >= 2).all()
-    assert model.provenance["source"] == "sfm" and "sha256:" in model.provenance["weights"]
+    assert model.provenance["builder"] == "sfm" and "sha256:" in model.provenance["weights"]
     for name in ("model_refined.ply", "model_coarse.ply"):
         head = (reconstructed / name).read_text().splitlines()
         assert head[0] == "ply" and any(line.startswith("element vertex") for line in head[:4])
@@ -134,3 +134,40 @@ def test_bad_captures_get_one_line(small_capture, reconstructed, tmp_path, capsy
     assert main(argv) == 1, case
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("onepose reconstruct: error: ") and words in lines[0], lines
+
+
+def test_evaluate_sfm_scores_ours_and_sift_against_the_mesh(small_capture, reconstructed, tmp_path, capsys):
+    """`onepose evaluate-sfm` on the reconstructed capture (its finished stages reused): three clouds scored
+    against the rendered mesh, SIFT through the same triangulation and filters."""
+    out = tmp_path / "eval"
+    shutil.copytree(reconstructed, out / small_capture.name)
+    assert main(["evaluate-sfm", str(small_capture), "--out", str(out), *ARGS]) == 0
+    res = json.loads((out / "sfm_eval.json").read_text())["objects"][small_capture.name]
+    assert res["texture"] == "textured"
+    for cloud in ("coarse", "refined", "sift"):
+        m = res[cloud]
+        assert 0 <= m["acc@1mm"] <= m["acc@3mm"] <= m["acc@5mm"] <= 1
+        assert 0 <= m["comp@1mm"] <= m["comp@3mm"] <= m["comp@5mm"] <= 1
+    assert res["refined"]["num_points"] > 20 and res["sift"]["num_points"] > 0
+    assert res["refined"]["acc@5mm"] > 0.5  # on the mesh, as the surface test above finds from depth
+    assert "refined" in capsys.readouterr().out
+
+
+def test_cached_backbone_coarse_matching_equals_matching_pair_by_pair(small_capture):
+    """Each image's backbone once, pairs batched: the same matches as LoFTR's own coarse mode pair by pair."""
+    import jax.numpy as jnp
+    from onepose_jax.nets.pretrained import load_loftr
+    from onepose_jax.sfm.reconstruct import ReconstructConfig, coarse_match_pairs, read_capture
+
+    cap = read_capture(small_capture, ReconstructConfig(down_ratio=1))
+    loftr, _ = load_loftr()
+    pairs = np.array([[0, 1], [1, 0], [2, 4], [5, 6], [7, 3]])
+    cached = coarse_match_pairs(loftr, cap.images, pairs, None, batch=2)
+    for (i, j), got in zip(pairs, cached, strict=True):
+        m = loftr.match_coarse_only(jnp.asarray(cap.images[i][None, ..., None]), jnp.asarray(cap.images[j][None, ..., None]))
+        v = np.asarray(m.valid[0])
+        want = np.c_[np.asarray(m.mkpts0_c[0])[v], np.asarray(m.mkpts1_c[0])[v], np.asarray(m.mconf[0])[v]]
+        # the same cells matched (the backbone of one image alone or beside another differs only in float32
+        # round-off, far below the gap between a match's confidence and the threshold here)
+        np.testing.assert_array_equal(got[:, :4], want[:, :4])
+        np.testing.assert_allclose(got[:, 4], want[:, 4], rtol=1e-4, atol=1e-6)
