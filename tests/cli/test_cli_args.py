@@ -14,7 +14,8 @@ from onepose_jax.cli import train as train_cli
 from onepose_jax.cli._args import UsageError
 from onepose_jax.cli.main import is_user_error, main
 
-COMMANDS = ("bench", "convert", "demo", "evaluate", "render", "report", "train")
+COMMANDS = ("bench", "convert", "demo", "evaluate", "evaluate-sfm", "import-model", "reconstruct", "render", "report",
+            "train")
 
 # ------------------------------------------------------------------------------------ documented flags
 
@@ -28,6 +29,24 @@ def test_render_flags():
     assert (a.jobs, a.test_frames, a.seed, a.supersample, a.crop_style, a.crop_depth, a.no_degrade) == (
         2, 3, 4, 2, "render", True, True)
     assert not a.no_occluder and a.objects is None and a.preset is None
+
+
+def test_the_command_list_is_complete():
+    from onepose_jax.cli.main import _commands
+
+    assert tuple(_commands()) == COMMANDS
+
+
+def test_reconstruct_flags():
+    from onepose_jax.cli import reconstruct
+
+    a = reconstruct.parse_args("CAP --out M --sequences 0 1 --weights W --down-ratio 2 --covis-num 6 --every-neighbour "
+                               "--verification known-poses --no-refine --force --no-progress".split())
+    assert a == reconstruct.ReconstructArgs(capture=Path("CAP"), out=Path("M"), sequences=(0, 1), weights=Path("W"),
+                                            down_ratio=2, covis_num=6, every_neighbour=True,
+                                            verification="known-poses", no_refine=True, force=True, no_progress=True)
+    d = reconstruct.parse_args(["CAP"])
+    assert d.sequences == (0,) and d.down_ratio == 5 and d.covis_num == 10 and d.verification == "colmap"
 
 
 def test_evaluate_flags():
@@ -144,6 +163,13 @@ def _bad_inputs(tmp: Path) -> list[tuple[list[str], int, str]]:
         (["bench", "nets", "--reference-repo", str(tmp)], 1, "not a OnePose_Plus_Plus checkout"),
         (["bench", "nets", "--max-matches", "-3"], 2, "--max-matches must be"),
         (["train", "nosuch"], 2, "unknown network 'nosuch'"),
+        (["reconstruct", str(tmp / "nocap"), "--out", str(tmp / "m")], 1, "no box3d_corners.txt"),
+        (["reconstruct", str(tmp), "--out", str(tmp / "m"), "--down-ratio", "0"], 2, "--down-ratio must be >= 1"),
+        (["reconstruct", str(tmp), "--out", str(tmp / "m"), "--weights", str(tmp / "none")], 1,
+         "no box3d_corners.txt"),
+        (["import-model", str(tmp), "--out", str(tmp / "m")], 1, "not a reference SfM output folder"),
+        (["evaluate-sfm", "--crop-size", "60", "--out", str(tmp / "m")], 2, "--crop-size must be"),
+        (["evaluate-sfm", "--objects", "teapot", "--out", str(tmp / "m")], 2, "no bundled object"),
         (["train", "export", "--workdir", str(tmp), "--out", str(tmp / "x")], 1, "not a `onepose train` run"),
     ]
 
@@ -156,7 +182,7 @@ def test_bad_inputs_give_one_line_and_exit_status(tmp_path, capsys, monkeypatch)
         assert rc == status, (argv, rc, err)
         assert err.startswith(f"onepose {argv[0]}: error: ") and words in err, (argv, err)
         assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, (argv, err)
-    assert not (tmp_path / "r").exists() and not (tmp_path / "e").exists()  # nothing ran
+    assert not any((tmp_path / d).exists() for d in ("r", "e", "m"))  # nothing ran, nothing written
 
 
 def test_parse_errors_exit_2_with_one_line(capsys, monkeypatch):
