@@ -66,3 +66,11 @@ def cereal_capture(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("cap") / "0002-cereal"
     render_capture(spec, out, seed=3, config=cfg)
     return out
+
+
+def pytest_collection_modifyitems(config, items):
+    """Modules holding `slow` tests first, each module kept together (its module-scoped fixtures are built
+    once per worker): xdist hands the long tests out at the start instead of leaving one worker on them while
+    the other idles at the end."""
+    slow_modules = {item.module.__name__ for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.module.__name__ not in slow_modules)

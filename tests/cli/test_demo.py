@@ -2,9 +2,11 @@
 
 import json
 
+import pytest
 from onepose_jax.cli.main import main
 
 
+@pytest.mark.slow
 def test_demo_writes_pictures_and_figures(tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--pairs", "2"]) == 0

@@ -53,6 +53,7 @@ def test_missing_and_unknown_weights_name_the_problem(fake_weights, tmp_path, mo
         pretrained.load_loftr("../toy")
 
 
+@pytest.mark.slow
 def test_the_shipped_tiny_sfm_loftr_loads_and_matches():
     assert "loftr_sfm_tiny" in pretrained.SHIPPED, "nets/weights/loftr_sfm_tiny is not registered in SHIPPED"
     model, config = pretrained.load_loftr()

@@ -49,6 +49,7 @@ def test_sample_gt_matches_draws_distinct_gt_cells():
 
 
 
+@pytest.mark.slow
 def test_loss_falls_on_a_fixed_batch(tmp_path):
     from ._fixed import FixedBatch  # here, not at the top: this file also runs as the 4-device script
 

@@ -164,6 +164,7 @@ FOCAL_CLAMP = 1e-6  # ops.losses.focal_loss clamps conf to [1e-6, 1 - 1e-6]
 FINE_FRACTION = 0.2
 
 
+@pytest.mark.slow
 def test_matcher_loss_falls_on_a_fixed_batch(capture, tmp_path):
     """Coarse loss: falls by more than one GT entry's share of the clamped focal loss,
     alpha (-log 1e-6) / (number of GT entries in the batch) (0.10 here; measured falls: 15 and 44 shares,
