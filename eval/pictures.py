@@ -21,6 +21,7 @@ from matplotlib.figure import Figure
 from onepose_jax.eval import metrics as M
 from onepose_jax.eval import report as R
 from onepose_jax.ops import geometry as G
+from onepose_jax.ops.files import write_ply  # noqa: F401 (the PLY writer of the pictures, one home: ops.files)
 
 GT_COLOR = (0, 255, 0)  # green, as in the OnePose++ paper's figures
 EST_COLOR = (0, 0, 255)  # blue
@@ -210,33 +211,6 @@ def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
     if not ok:
         raise OSError(f"PNG encoding failed for {path}")
     R.atomic_write_bytes(path, buf.tobytes())
-
-
-def write_ply(path: str | os.PathLike, points: np.ndarray, colors: np.ndarray | None = None) -> None:
-    """Write points [N, 3] (float32 x, y, z) with colours [N, 3] (uint8, or float in [0, 1]) as binary PLY.
-
-    Little-endian binary with `red green blue` uchar properties, readable by trimesh, MeshLab, Open3D.
-    Without colours every point is written grey (128).
-    """
-    points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must be [N, 3], got shape {points.shape}")
-    if colors is None:
-        colors = np.full((len(points), 3), 128, np.uint8)
-    colors = np.asarray(colors)
-    if colors.shape != points.shape:
-        raise ValueError(f"colors must be [N, 3] like points {points.shape}, got shape {colors.shape}")
-    if colors.dtype != np.uint8:
-        colors = (np.clip(colors.astype(np.float64), 0.0, 1.0) * 255).round().astype(np.uint8)
-    vertex = np.empty(len(points), dtype=[("xyz", "<f4", (3,)), ("rgb", "u1", (3,))])
-    vertex["xyz"], vertex["rgb"] = points, colors
-    header = (
-        "ply\nformat binary_little_endian 1.0\n"
-        f"element vertex {len(points)}\n"
-        "property float x\nproperty float y\nproperty float z\n"
-        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
-    )
-    R.atomic_write_bytes(path, header.encode("ascii") + vertex.tobytes())
 
 
 def _save_figure(fig: Figure, path: str | os.PathLike, dpi: int) -> None:

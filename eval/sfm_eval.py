@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from onepose_jax.ops.files import atomic_write_text
+from onepose_jax.ops.files import atomic_write_text, read_ply_points
 from onepose_jax.sfm.reconstruct import ReconstructConfig, read_capture, reconstruct
 
 
@@ -66,13 +66,6 @@ def sift_sfm(obj_dir: str | Path, work: str | Path, config: ReconstructConfig) -
     return {"points": pts, **report}
 
 
-def _read_ply_points(path: Path) -> np.ndarray:
-    lines = path.read_text().splitlines()
-    n = int(next(s for s in lines if s.startswith("element vertex")).split()[-1])
-    start = lines.index("end_header") + 1
-    return np.array([[float(v) for v in s.split()[:3]] for s in lines[start:start + n]]).reshape(-1, 3)
-
-
 def evaluate_objects(captures: list[Path], out: Path, loftr, config: ReconstructConfig, *, weights_id: str = "",
                      progress: bool = False) -> dict[str, Any]:
     """Reconstruct each capture (ours and SIFT) and score the coarse, refined and SIFT clouds against its mesh;
@@ -90,8 +83,8 @@ def evaluate_objects(captures: list[Path], out: Path, loftr, config: Reconstruct
         t0 = time.perf_counter()
         sift = sift_sfm(cap, out / cap.name / "sift_colmap", config)
         t_sift = time.perf_counter() - t0
-        clouds = {"coarse": _read_ply_points(out / cap.name / "model_coarse.ply"),
-                  "refined": _read_ply_points(out / cap.name / "model_refined.ply"), "sift": sift["points"]}
+        clouds = {"coarse": read_ply_points(out / cap.name / "model_coarse.ply"),
+                  "refined": read_ply_points(out / cap.name / "model_refined.ply"), "sift": sift["points"]}
         render = json.loads((cap / "render.json").read_text()) if (cap / "render.json").is_file() else {}
         results["objects"][cap.name] = {
             "texture": ("unknown" if "textured" not in render else "textured" if render["textured"] else "low-texture"),

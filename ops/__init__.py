@@ -9,7 +9,7 @@ from onepose_jax.ops._exports import lazy_exports
 
 __all__, __getattr__, __dir__ = lazy_exports(__name__, {
     "files": ("ConfigError", "atomic_dir", "atomic_write_bytes", "atomic_write_text", "decode_config",
-              "encode_config", "load_config", "save_config"),
+              "encode_config", "load_config", "save_config", "write_ply", "read_ply_points"),
     "geometry": ("assert_rigid", "backproject", "camera_center", "compose", "depth_consistent", "invert",
                  "is_rigid", "make_transform", "points_visible", "pose_errors", "project", "project_points",
                  "quat_wxyz_to_matrix", "matrix_to_quat_wxyz", "relative_pose", "rotation_error_deg",

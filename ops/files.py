@@ -26,6 +26,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 TRUSTED_MODULES = ("onepose_jax.",)
 
 
@@ -202,3 +204,45 @@ def load_config(path: str | os.PathLike, *, expected: type | None = None,
     if expected is not None and not isinstance(config, expected):
         raise ConfigError(f"{path}: holds a {type(config).__name__}, expected a {expected.__name__}")
     return config
+
+
+def write_ply(path: str | os.PathLike, points, colors=None) -> None:
+    """Write points [N, 3] (float32 x, y, z) with colours [N, 3] (uint8, or float in [0, 1]) as binary PLY.
+
+    Little-endian binary with `red green blue` uchar properties, readable by trimesh, MeshLab, Open3D.
+    Without colours every point is written grey (128).
+    """
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be [N, 3], got shape {points.shape}")
+    if colors is None:
+        colors = np.full((len(points), 3), 128, np.uint8)
+    colors = np.asarray(colors)
+    if colors.shape != points.shape:
+        raise ValueError(f"colors must be [N, 3] like points {points.shape}, got shape {colors.shape}")
+    if colors.dtype != np.uint8:
+        colors = (np.clip(colors.astype(np.float64), 0.0, 1.0) * 255).round().astype(np.uint8)
+    vertex = np.empty(len(points), dtype=[("xyz", "<f4", (3,)), ("rgb", "u1", (3,))])
+    vertex["xyz"], vertex["rgb"] = points, colors
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {len(points)}\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
+    atomic_write_bytes(path, header.encode("ascii") + vertex.tobytes())
+
+
+def read_ply_points(path: str | os.PathLike) -> np.ndarray:
+    """Points [N, 3] (float64) of a PLY that `write_ply` wrote (binary little-endian, xyz float + rgb uchar)."""
+    data = Path(path).read_bytes()
+    end = data.find(b"end_header\n")
+    if not data.startswith(b"ply\n") or end < 0:
+        raise ValueError(f"{path}: not a PLY file")
+    header = data[:end].decode("ascii", "replace").splitlines()
+    if "format binary_little_endian 1.0" not in header:
+        raise ValueError(f"{path}: only the binary little-endian PLY of write_ply is read here")
+    n = int(next(h for h in header if h.startswith("element vertex")).split()[-1])
+    vertex = np.frombuffer(data[end + len(b"end_header\n"):], dtype=[("xyz", "<f4", (3,)), ("rgb", "u1", (3,))],
+                           count=n)
+    return vertex["xyz"].astype(np.float64)

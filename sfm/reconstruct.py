@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from onepose_jax.ops.files import atomic_write_bytes, atomic_write_text
+from onepose_jax.ops.files import atomic_write_bytes, atomic_write_text, write_ply
 from onepose_jax.sfm.depth_solve import DepthSolveConfig
 
 
@@ -215,18 +215,6 @@ def coarse_match_pairs(loftr, images: np.ndarray, pairs: np.ndarray, thr: float 
                 out.append(np.c_[k0[b][v], k1[b][v], conf[b][v]].astype(np.float64))
             bar.update(len(chunk))
     return out
-
-
-def write_ply(path: Path, points: np.ndarray, colors: np.ndarray | None = None) -> None:
-    """An ASCII PLY of points [N, 3] (metres, object frame), optional uint8 colours [N, 3]; atomic."""
-    head = ["ply", "format ascii 1.0", f"element vertex {len(points)}", "property float x", "property float y",
-            "property float z"]
-    if colors is not None:
-        head += ["property uchar red", "property uchar green", "property uchar blue"]
-    head.append("end_header")
-    rows = [" ".join(f"{v:.7g}" for v in p) + ("" if colors is None else " " + " ".join(str(int(c)) for c in col))
-            for p, col in zip(points, colors if colors is not None else [None] * len(points), strict=True)]
-    atomic_write_text(path, "\n".join(head + rows) + "\n", fsync=False)
 
 
 def _postprocess(points, obs_point, obs_image, box, config: ReconstructConfig, report: dict, tag: str):

@@ -56,12 +56,10 @@ def test_reconstruct_writes_a_model_on_the_surface(reconstructed, small_capture)
     assert model.desc_coarse.shape == (model.num_points, 96) and model.desc_fine.shape == (model.num_points, 32)
     assert (model.track_lengths >= 2).all()
     assert model.provenance["builder"] == "sfm" and "sha256:" in model.provenance["weights"]
-    for name in ("model_refined.ply", "model_coarse.ply"):
-        head = (reconstructed / name).read_text().splitlines()
-        assert head[0] == "ply" and any(line.startswith("element vertex") for line in head[:4])
-    n_ply = int(next(s for s in (reconstructed / "model_refined.ply").read_text().splitlines()
-                     if s.startswith("element vertex")).split()[-1])
-    assert n_ply == model.num_points
+    from onepose_jax.ops.files import read_ply_points
+
+    np.testing.assert_allclose(read_ply_points(reconstructed / "model_refined.ply"), model.points, rtol=0, atol=0)
+    assert 0 < len(read_ply_points(reconstructed / "model_coarse.ply"))
     assert (reconstructed / "colmap" / "coarse_work" / "model").is_dir()
     assert set(report["stages"]) >= {"pairs", "coarse", "keypoints", "triangulate", "fine", "depth", "model"}
     # on the true surface: 128 px crops of a ~20 cm object are ~2 mm per pixel; a grid keypoint is off by up to
