@@ -5,6 +5,7 @@ import dataclasses
 import json
 import shutil
 
+import cv2
 import numpy as np
 import pytest
 from onepose_jax.cli.main import main
@@ -149,6 +150,11 @@ def test_evaluate_sfm_scores_ours_and_sift_against_the_mesh(small_capture, recon
     assert res["refined"]["num_points"] > 20 and res["sift"]["num_points"] > 0
     assert res["refined"]["acc@5mm"] > 0.5  # on the mesh, as the surface test above finds from depth
     assert "refined" in capsys.readouterr().out
+    from onepose_jax.ops.files import read_ply_points
+
+    assert len(read_ply_points(out / small_capture.name / "sift.ply")) == res["sift"]["num_points"]
+    picture = cv2.imread(str(out / small_capture.name / "clouds.png"))
+    assert picture is not None and picture.shape[1] > 3 * picture.shape[0] // 2  # three panels side by side
 
 
 def test_cached_backbone_coarse_matching_equals_matching_pair_by_pair(small_capture):
