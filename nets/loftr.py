@@ -273,21 +273,28 @@ class LoFTR(nnx.Module):
                 raise ValueError(f"{name} must be [B, M, 2] with B = {b}, got {tuple(k.shape)}")
         if mkpts0_c.shape != mkpts1_c.shape:
             raise ValueError(f"mkpts0_c and mkpts1_c shapes differ: {mkpts0_c.shape} vs {mkpts1_c.shape}")
-        feats = self.features(image0, image1)
+        return self.refine_features(self.features(image0, image1), mkpts0_c, mkpts1_c)
 
-        def clip_and_cells(kpts, image, coarse):
-            h, w = image.shape[1:3]
+    def refine_features(self, feats: BackboneFeatures, mkpts0_c, mkpts1_c) -> RefineResult:
+        """`refine` on backbone maps computed beforehand (image sizes follow from the fine maps, 2x their
+        size): the SfM computes each image's backbone once and refines all of its pairs from it."""
+        if self.config.fine_concat_coarse_feat:
+            raise ValueError("refine mode needs fine_concat_coarse_feat=False (the SfM LoFTR config, e.g. LOFTR_SFM)")
+
+        def clip_and_cells(kpts, fine, coarse):
+            h, w = fine.shape[1] * 2, fine.shape[2] * 2
             hc, wc = coarse.shape[1:3]
             lim = jnp.asarray([w - 2, h - 2], jnp.float32)
             kpts = jnp.clip(kpts.astype(jnp.float32), 0.0, lim)
             cell = jnp.round(kpts / jnp.float32(h / hc)).astype(jnp.int32)  # jnp.round: half to even
             return kpts, cell[..., 1] * wc + cell[..., 0]
 
-        k0, i_ids = clip_and_cells(mkpts0_c, image0, feats.coarse0)
-        k1, j_ids = clip_and_cells(mkpts1_c, image1, feats.coarse1)
+        k0, i_ids = clip_and_cells(mkpts0_c, feats.fine0, feats.coarse0)
+        k1, j_ids = clip_and_cells(mkpts1_c, feats.fine1, feats.coarse1)
         fs = self.fine(feats, i_ids, j_ids)
         k1_f = k1 + self.fine_offset_px(feats, fs.expec_f)
-        hw0, hw1 = tuple(image0.shape[1:3]), tuple(image1.shape[1:3])
+        hw0 = (feats.fine0.shape[1] * 2, feats.fine0.shape[2] * 2)
+        hw1 = (feats.fine1.shape[1] * 2, feats.fine1.shape[2] * 2)
         near = jax.vmap(sample_nearest, in_axes=(0, 0, None))
         bil = jax.vmap(sample_bilinear, in_axes=(0, 0, None))
         return RefineResult(

@@ -58,11 +58,11 @@ def greedy_reference_nodes(num_keypoints: list[int], obs_point: np.ndarray, obs_
 @functools.cache
 def _jitted_refine():
     from flax import nnx
+    from onepose_jax.nets.loftr import BackboneFeatures
 
     @nnx.jit
-    def run(model, image0, image1, k0, k1):
-        out = model.refine(image0, image1, k0, k1)
-        return out.mkpts1_f
+    def run(model, c0, c1, f0, f1, k0, k1):
+        return model.refine_features(BackboneFeatures(c0, c1, f0, f1), k0, k1).mkpts1_f
 
     return run
 
@@ -73,7 +73,8 @@ def fine_match_tracks(loftr, images: np.ndarray, keypoints: list[np.ndarray], ob
     """The fine-matched pixel of every non-reference observation `[M, 2]` (reference rows: their own pixel).
 
     For each reference image and each other image sharing tracks with it, LoFTR's refine mode (window 9)
-    moves the other image's keypoint (COLMAP's pixel, grid + 0.5) around the reference keypoint; the pairs'
+    moves the other image's keypoint (COLMAP's pixel, grid + 0.5) around the reference keypoint, from backbone
+    maps computed once per image (`LoFTR.refine_features`; the reference recomputes both per pair); the pairs'
     points are padded to a bucket size so that every pair reuses one compiled program.
     """
     import jax.numpy as jnp
@@ -87,8 +88,12 @@ def fine_match_tracks(loftr, images: np.ndarray, keypoints: list[np.ndarray], ob
     groups: dict[tuple[int, int], list[int]] = {}
     for r in others.tolist():
         groups.setdefault((int(obs_image[ref_of_row[r]]), int(obs_image[r])), []).append(r)
+    from onepose_jax.sfm.features import backbone_maps
+
     run = _jitted_refine()
     loftr.eval()
+    maps = [backbone_maps(loftr, images[s:s + 8]) for s in range(0, len(images), 8)]  # each image's once
+    coarse, fine = np.concatenate([m[0] for m in maps]), np.concatenate([m[1] for m in maps])
     for (a, b), rows in groups.items():
         rows = np.asarray(rows)
         for start in range(0, len(rows), max(buckets)):
@@ -98,8 +103,8 @@ def fine_match_tracks(loftr, images: np.ndarray, keypoints: list[np.ndarray], ob
             k1 = np.zeros((1, m, 2), np.float32)
             k0[0, :len(chunk)] = xy[ref_of_row[chunk]]
             k1[0, :len(chunk)] = xy[chunk]
-            out = run(loftr, jnp.asarray(images[a][None, ..., None]), jnp.asarray(images[b][None, ..., None]),
-                      jnp.asarray(k0), jnp.asarray(k1))
+            out = run(loftr, jnp.asarray(coarse[a:a + 1]), jnp.asarray(coarse[b:b + 1]), jnp.asarray(fine[a:a + 1]),
+                      jnp.asarray(fine[b:b + 1]), jnp.asarray(k0), jnp.asarray(k1))
             target[chunk] = np.asarray(out[0, :len(chunk)], np.float64)
         if progress is not None:
             progress(1)

@@ -175,3 +175,25 @@ def test_cached_backbone_coarse_matching_equals_matching_pair_by_pair(small_capt
         # round-off, far below the gap between a match's confidence and the threshold here)
         np.testing.assert_array_equal(got[:, :4], want[:, :4])
         np.testing.assert_allclose(got[:, 4], want[:, 4], rtol=1e-4, atol=1e-6)
+
+
+def test_refine_from_cached_maps_equals_refine_mode(small_capture):
+    """`LoFTR.refine_features` on maps computed per image gives `LoFTR.refine`'s refined keypoints."""
+    import jax.numpy as jnp
+    from onepose_jax.nets.loftr import BackboneFeatures
+    from onepose_jax.nets.pretrained import load_loftr
+    from onepose_jax.sfm.features import backbone_maps
+    from onepose_jax.sfm.reconstruct import ReconstructConfig, read_capture
+
+    cap = read_capture(small_capture, ReconstructConfig(down_ratio=1))
+    loftr, _ = load_loftr()
+    rng = np.random.default_rng(0)
+    k0 = jnp.asarray(rng.integers(0, 16, (1, 40, 2)) * 8 + 0.5, jnp.float32)
+    k1 = jnp.asarray(np.clip(np.asarray(k0) + rng.integers(-1, 2, (1, 40, 2)) * 8, 0.5, 120.5), jnp.float32)
+    a, b = cap.images[2][None, ..., None], cap.images[3][None, ..., None]
+    want = loftr.refine(jnp.asarray(a), jnp.asarray(b), k0, k1)
+    c, f = backbone_maps(loftr, cap.images[[2, 3]])
+    got = loftr.refine_features(BackboneFeatures(*(jnp.asarray(x) for x in (c[:1], c[1:], f[:1], f[1:]))), k0, k1)
+    np.testing.assert_array_equal(np.asarray(got.mkpts0_f), np.asarray(want.mkpts0_f))
+    # one image's backbone alone or in a batch of two: float32 round-off only (offsets are in pixels)
+    np.testing.assert_allclose(np.asarray(got.mkpts1_f), np.asarray(want.mkpts1_f), rtol=0, atol=1e-3)

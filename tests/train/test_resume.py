@@ -24,6 +24,7 @@ from onepose_jax.train.config import OptimConfig, TrainConfig
 from onepose_jax.train.loop import Task, TrainingInterrupted, train
 
 TOTAL = 24  # 48 examples / (4 x accum 2) = 6 steps per epoch, 4 epochs
+GATE_STEP = 4  # the first checkpoint is step 3 (ckpt_every 3)
 
 
 class Net(nnx.Module):
@@ -37,19 +38,27 @@ class Net(nnx.Module):
 
 
 class Data:
-    """y = x.w with per-example noise from the augmentation seed; optional delay per load."""
+    """y = x.w with per-example noise from the augmentation seed; optional delay per load.
 
-    def __init__(self, delay: float = 0.0):
+    gate: a file path; the loads of updates after the first checkpoint (step >= GATE_STEP) wait until it exists
+    (at most 120 s), so the run is held mid-way, with its first checkpoint written, for as long as a test needs
+    to stop it, however loaded the machine (a fixed delay let a busy CI machine finish the run first)."""
+
+    def __init__(self, delay: float = 0.0, gate: str | None = None):
         rng = np.random.default_rng(0)
         self.x = rng.normal(size=(48, 3)).astype(np.float32)
         self.y = self.x @ np.array([1.0, -2.0, 0.5], np.float32)
-        self.delay = delay
+        self.delay, self.gate = delay, gate
 
     def __len__(self):
         return len(self.x)
 
     def load(self, indices, seeds):
         time.sleep(self.delay)
+        if self.gate is not None and int(seeds[0][1]) >= GATE_STEP:
+            deadline = time.time() + 120
+            while not os.path.exists(self.gate) and time.time() < deadline:
+                time.sleep(0.05)
         noise = np.array([np.random.default_rng(s).normal() * 0.01 for s in seeds], np.float32)
         return {"x": self.x[indices], "y": self.y[indices] + noise}
 
@@ -78,8 +87,8 @@ def run_config(workdir: str) -> TrainConfig:
     )
 
 
-def main(workdir: str, delay: float) -> None:
-    data = Data(delay)
+def main(workdir: str, delay: float, gate: str | None = None) -> None:
+    data = Data(delay, gate)
 
     def validate(model, step):
         return {"val_mse": float(jnp.mean((model(data.x) - data.y) ** 2))}
@@ -93,8 +102,8 @@ def main(workdir: str, delay: float) -> None:
     np.savez(Path(workdir) / "final.npz", **flat)
 
 
-def _cmd(workdir, delay):
-    return [sys.executable, __file__, str(workdir), str(delay)]
+def _cmd(workdir, delay, gate=None):
+    return [sys.executable, __file__, str(workdir), str(delay)] + ([str(gate)] if gate else [])
 
 
 def _train_lines(path):
@@ -120,12 +129,11 @@ def reference_run(tmp_path_factory):
 
 
 def _stop_after_first_checkpoint(workdir, sig):
-    """Start the run, send `sig` once its first checkpoint exists; returns (process, steps saved, stderr).
-
-    The run is slowed to 0.5 s per load (~24 s for the whole run) so that the signal lands mid-run even on a
-    loaded machine: at 0.1 s the rest of the run (~5 s) finished before a busy machine delivered it (CI saw it).
-    The delay changes when batches are ready, never their content, so the resumed run is still bit-exact."""
-    proc = subprocess.Popen(_cmd(workdir, 0.5), env=ENV, stderr=subprocess.PIPE, text=True)
+    """Start the run held after its first checkpoint (`Data.gate`), send `sig` once that checkpoint exists;
+    returns (process, steps saved, stderr). The gate changes when batches are ready, never their content,
+    so the resumed run is still bit-exact."""
+    gate = workdir.parent / f"{workdir.name}.go"
+    proc = subprocess.Popen(_cmd(workdir, 0.0, gate), env=ENV, stderr=subprocess.PIPE, text=True)
     ckdir = workdir / "checkpoints"
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None:
@@ -135,6 +143,7 @@ def _stop_after_first_checkpoint(workdir, sig):
     assert proc.poll() is None, "training finished before it could be stopped"
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
+    gate.touch()  # nothing waits on it any more; a leftover process would go on
     saved = sorted(int(p.name) for p in ckdir.iterdir() if p.name.isdigit())
     assert saved and max(saved) < TOTAL and not (workdir / "final.npz").exists()
     return proc, saved, err
@@ -325,4 +334,4 @@ def test_a_moved_run_folder_resumes(tmp_path, quick_run):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], float(sys.argv[2]))
+    main(sys.argv[1], float(sys.argv[2]), sys.argv[3] if len(sys.argv) > 3 else None)
