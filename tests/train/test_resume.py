@@ -128,22 +128,34 @@ def reference_run(tmp_path_factory):
     return ref
 
 
+def _held(workdir) -> bool:
+    """The run is held at the gate: update GATE_STEP is logged (so the main thread has left the save of the
+    first checkpoint and waits in the data queue) and that checkpoint is finalised (orbax writes
+    _CHECKPOINT_METADATA last; the step folder itself exists from the start of the save)."""
+    log = workdir / "metrics.jsonl"
+    logged = log.is_file() and any(json.loads(line).get("step", 0) >= GATE_STEP and "loss" in line
+                                   for line in log.read_text().splitlines() if line.strip())
+    ckdir = workdir / "checkpoints"
+    done = ckdir.is_dir() and any(p.name.isdigit() and (p / "_CHECKPOINT_METADATA").is_file() for p in ckdir.iterdir())
+    return logged and done
+
+
 def _stop_after_first_checkpoint(workdir, sig):
-    """Start the run held after its first checkpoint (`Data.gate`), send `sig` once that checkpoint exists;
-    returns (process, steps saved, stderr). The gate changes when batches are ready, never their content,
-    so the resumed run is still bit-exact."""
+    """Start the run held after its first checkpoint (`Data.gate`), send `sig` once it is held there (the main
+    thread waiting for data, so a SIGINT never lands inside a checkpoint save); returns (process, steps saved,
+    stderr). The gate changes when batches are ready, never their content, so the resumed run is bit-exact."""
     gate = workdir.parent / f"{workdir.name}.go"
     proc = subprocess.Popen(_cmd(workdir, 0.0, gate), env=ENV, stderr=subprocess.PIPE, text=True)
-    ckdir = workdir / "checkpoints"
     deadline = time.time() + 240
-    while time.time() < deadline and proc.poll() is None:
-        if ckdir.is_dir() and any(p.name.isdigit() for p in ckdir.iterdir()):
-            break
-        time.sleep(0.01)
+    while time.time() < deadline and proc.poll() is None and not _held(workdir):
+        time.sleep(0.02)
     assert proc.poll() is None, "training finished before it could be stopped"
+    assert _held(workdir), "the run did not reach its first checkpoint in 240 s"
     proc.send_signal(sig)
-    _, err = proc.communicate(timeout=60)
-    gate.touch()  # nothing waits on it any more; a leftover process would go on
+    time.sleep(1.0)
+    gate.touch()  # the held data thread may go on: it meets the stop flag (or a dead process)
+    _, err = proc.communicate(timeout=180)
+    ckdir = workdir / "checkpoints"
     saved = sorted(int(p.name) for p in ckdir.iterdir() if p.name.isdigit())
     assert saved and max(saved) < TOTAL and not (workdir / "final.npz").exists()
     return proc, saved, err
