@@ -143,7 +143,14 @@ class Prefetcher:
 
     def __iter__(self) -> Iterator[tuple[int, Any]]:
         for expected in self._steps:
-            s, batch, err = self._q.get()
+            # a timed wait, so that the main thread returns to Python between waits: a Ctrl-C that the kernel
+            # delivered to another thread (XLA's, orbax's, this one) is handled while waiting for data
+            while True:
+                try:
+                    s, batch, err = self._q.get(timeout=0.1)
+                    break
+                except queue.Empty:
+                    continue
             if err is not None:
                 raise RuntimeError(f"data loading failed for step {s}: {err}") from err
             assert s == expected, (s, expected)

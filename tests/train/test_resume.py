@@ -151,10 +151,9 @@ def _stop_after_first_checkpoint(workdir, sig):
         time.sleep(0.02)
     assert proc.poll() is None, "training finished before it could be stopped"
     assert _held(workdir), "the run did not reach its first checkpoint in 240 s"
-    proc.send_signal(sig)
-    time.sleep(1.0)
-    gate.touch()  # the held data thread may go on: it meets the stop flag (or a dead process)
+    proc.send_signal(sig)  # the main thread waits for data (timed waits): it handles the signal at once
     _, err = proc.communicate(timeout=180)
+    gate.touch()  # nothing waits on it any more
     ckdir = workdir / "checkpoints"
     saved = sorted(int(p.name) for p in ckdir.iterdir() if p.name.isdigit())
     assert saved and max(saved) < TOTAL and not (workdir / "final.npz").exists()
