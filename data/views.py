@@ -65,13 +65,8 @@ def _verify_frames(seq, crop_size: int | None, meta: Path) -> None:
         if crop_size is not None and crop.shape[0] != crop_size:
             raise CaptureError(f"{seq.image_paths[i]}: crop is {crop.shape[1]}x{crop.shape[0]} but {meta} records "
                                f"crop_size {crop_size} (its intrin_ba/ K is for that size)")
-        full = cv2.imread(str(seq.full_image_paths[i]), cv2.IMREAD_GRAYSCALE)
-        if full is None:
-            raise CaptureError(f"{seq.full_image_paths[i]}: image cannot be decoded (truncated or corrupt)")
-        depth = cv2.imread(str(seq.extra_paths["depth"][i]), cv2.IMREAD_UNCHANGED)
-        if depth is None or depth.dtype != np.uint16 or depth.ndim != 2:
-            raise CaptureError(f"{seq.extra_paths['depth'][i]}: depth must be a single-channel uint16 PNG "
-                               "(0.1 mm units) that decodes")
+        full = _read_gray(str(seq.full_image_paths[i]))
+        depth = _read_depth(str(seq.extra_paths["depth"][i]))
         if depth.shape != full.shape:
             raise CaptureError(f"{seq.extra_paths['depth'][i]}: depth is {depth.shape[1]}x{depth.shape[0]} but "
                                f"its frame {seq.full_image_paths[i]} is {full.shape[1]}x{full.shape[0]}")

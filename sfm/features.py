@@ -23,12 +23,16 @@ def _jitted_backbone():
     return run
 
 
-def backbone_maps(loftr: nnx.Module, images: Float[np.ndarray, "R H W"]) -> tuple[np.ndarray, np.ndarray]:
+def backbone_maps(loftr: nnx.Module, images: Float[np.ndarray, "R H W"], chunk: int | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """Coarse `[R, H/8, W/8, Cc]` and fine `[R, H/2, W/2, Cf]` maps of grayscale images `[R, H, W]` in [0, 1]
-    from the backbone of a `nets.loftr.LoFTR` (or any model with a LoFTR-style `backbone`), in eval mode."""
+    from the backbone of a `nets.loftr.LoFTR` (or any model with a LoFTR-style `backbone`), in eval mode, `chunk`
+    images per call (None: all at once; eval-mode BatchNorm: a map does not depend on the images beside it)."""
     loftr.eval()
-    coarse, fine = _jitted_backbone()(loftr, jnp.asarray(np.asarray(images, np.float32))[..., None])
-    return np.asarray(coarse), np.asarray(fine)
+    images = np.asarray(images, np.float32)
+    chunk = max(len(images), 1) if chunk is None else chunk
+    parts = [_jitted_backbone()(loftr, jnp.asarray(images[s:s + chunk])[..., None]) for s in range(0, len(images), chunk)]
+    return (np.concatenate([np.asarray(c) for c, _ in parts]), np.concatenate([np.asarray(f) for _, f in parts]))
 
 
 @functools.partial(jax.jit, static_argnums=3)

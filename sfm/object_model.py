@@ -138,13 +138,7 @@ class ObjectModel:
         if manifest.get("version") != FORMAT_VERSION:
             raise ObjectModelError(f"{mfile}: object model version {manifest.get('version')!r}; this code reads "
                                    f"version {FORMAT_VERSION}")
-        try:
-            with np.load(afile, allow_pickle=False) as z:
-                arrays = {k: z[k] for k in z.files}
-        except FileNotFoundError:
-            raise ObjectModelError(f"{path}: no {ARRAYS}") from None
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
-            raise ObjectModelError(f"{afile}: cannot read the arrays ({type(err).__name__}: {err})") from None
+        arrays = read_arrays(afile, missing=f"{path}: no {ARRAYS}")
         missing = [k for k in _ARRAY_KEYS if k not in arrays]
         if missing:
             raise ObjectModelError(f"{afile}: missing arrays {missing}")
@@ -158,6 +152,18 @@ class ObjectModel:
             if manifest.get(key) != value:
                 raise ObjectModelError(f"{mfile}: {key} is {manifest.get(key)!r} but the arrays have {value}")
         return model
+
+
+def read_arrays(path: Path, missing: str) -> dict[str, np.ndarray]:
+    """Every array of the .npz `path`; ObjectModelError `missing` when it does not exist, or naming the file when
+    it cannot be read (truncated, not a zip, pickled objects)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise ObjectModelError(missing) from None
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
+        raise ObjectModelError(f"{path}: cannot read the arrays ({type(err).__name__}: {err})") from None
 
 
 def _validate(m: ObjectModel, where: str) -> None:

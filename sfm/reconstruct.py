@@ -20,6 +20,7 @@ the object's `box3d_corners.txt`.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import json
@@ -171,20 +172,18 @@ def _bar(total: int, desc: str, enabled: bool):
     return tqdm(total=total, desc=desc, disable=not enabled, leave=False)
 
 
-def coarse_match_pairs(loftr, images: np.ndarray, pairs: np.ndarray, thr: float | None,
+def coarse_match_pairs(loftr, maps: tuple[np.ndarray, np.ndarray], pairs: np.ndarray, thr: float | None,
                        progress: bool = False, batch: int = 4) -> list[np.ndarray]:
     """Coarse-only LoFTR matches [M, 5] (x0, y0, x1, y1, conf: grid points 8 (i % w, i // w), as the
     reference's coarse mode) of every pair.
 
-    Each image's backbone runs once (`sfm.features.backbone_maps`; eval mode, so a map does not depend on the
-    images batched with it) and is reused for all of its pairs, where the reference recomputes it per pair;
-    pairs then go through the coarse transformer and matching `batch` at a time in one jitted program
+    maps: every image's backbone maps (`sfm.features.backbone_maps`), computed once and reused for all of its
+    pairs, where the reference recomputes them per pair; pairs then go through the coarse transformer and matching `batch` at a time in one jitted program
     (fixed-size outputs, the last batch padded).
     """
     import jax.numpy as jnp
     from flax import nnx
     from onepose_jax.nets.loftr import BackboneFeatures
-    from onepose_jax.sfm.features import backbone_maps
 
     @nnx.jit
     def match(model, c0, c1, f0, f1, thr_):
@@ -195,12 +194,7 @@ def coarse_match_pairs(loftr, images: np.ndarray, pairs: np.ndarray, thr: float 
 
     loftr.eval()
     thr_ = jnp.float32(loftr.config.match_coarse.thr if thr is None else thr)
-    coarse_maps, fine_maps = [], []
-    for start in range(0, len(images), 8):
-        c, f = backbone_maps(loftr, images[start:start + 8])
-        coarse_maps.append(c)
-        fine_maps.append(f)
-    coarse_all, fine_all = np.concatenate(coarse_maps), np.concatenate(fine_maps)
+    coarse_all, fine_all = maps
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
     out = []
     with _bar(len(pairs), "coarse matching", progress) as bar:
@@ -223,7 +217,8 @@ def _postprocess(points, obs_point, obs_image, box, config: ReconstructConfig, r
     from onepose_jax.sfm.postprocess import merge_close, track_length_threshold
 
     n0 = len(points)
-    keep = inside_box(points, box) if config.box_filter else np.ones(n0, bool)
+    in_box = inside_box(points, box)
+    keep = in_box.copy() if config.box_filter else np.ones(n0, bool)
     lengths = np.bincount(obs_point, minlength=n0)
     L = track_length_threshold(lengths[keep], config.max_points)
     keep &= lengths >= L
@@ -235,8 +230,7 @@ def _postprocess(points, obs_point, obs_image, box, config: ReconstructConfig, r
         new_of_old[idx[members]] = g
         merged[g] = points[idx[members]].mean(0)
     rows = np.nonzero(new_of_old[obs_point] >= 0)[0]
-    report[f"{tag}_points"] = {"triangulated": int(n0), "in_box": int(keep.sum() if not config.box_filter else
-                                                                      inside_box(points, box).sum()),
+    report[f"{tag}_points"] = {"triangulated": int(n0), "in_box": int(in_box.sum()),
                                "min_track_length": int(L), "merged": int(len(groups))}
     return merged, new_of_old[obs_point[rows]], obs_image[rows], rows
 
@@ -263,6 +257,7 @@ def reconstruct(obj_dir: str | Path, out: str | Path, loftr, config: Reconstruct
     report: dict[str, Any] = {"capture": str(cap.path), "frames": len(cap.names), "weights": weights_id,
                               "config": asdict(config), "stages": {}}
     stages = Stages(out / "stages", force, report, progress)
+    maps = functools.cache(lambda: backbone_maps(loftr, cap.images, chunk=8))  # once, only if a stage needs them
     cfg_key = _digest(asdict(config))
     in_key = _digest(cap.images, cap.K, cap.T_cam_obj, cap.sequence, weights_id)
 
@@ -275,7 +270,7 @@ def reconstruct(obj_dir: str | Path, out: str | Path, loftr, config: Reconstruct
                                   f"{len(cap.names)} frames")
 
     def coarse():
-        m = coarse_match_pairs(loftr, cap.images, pairs, config.coarse_thr, progress)
+        m = coarse_match_pairs(loftr, maps(), pairs, config.coarse_thr, progress)
         flat, off = _ragged(m, np.float64, 5)
         return {"matches": flat, "offsets": off}
 
@@ -317,7 +312,7 @@ def reconstruct(obj_dir: str | Path, out: str | Path, loftr, config: Reconstruct
             groups = len({(int(tr["obs_image"][ref[p]]), int(i)) for p, i in zip(tr["obs_point"], tr["obs_image"],
                                                                                strict=True)})
             with _bar(groups, "fine matching", progress) as bar:
-                target = fine_match_tracks(loftr, cap.images, kps, tr["obs_point"], tr["obs_image"], tr["obs_kp"], ref,
+                target = fine_match_tracks(loftr, maps(), kps, tr["obs_point"], tr["obs_image"], tr["obs_kp"], ref,
                                            progress=bar.update)
             return {"ref_row": ref, "target_xy": target}
 
@@ -346,13 +341,8 @@ def reconstruct(obj_dir: str | Path, out: str | Path, loftr, config: Reconstruct
         raise ReconstructionError(f"{cap.path}: no point lies in the box of box3d_corners.txt (of "
                                   f"{len(points)} triangulated)")
     obs_xy = reproject_observations(final, cap.K, cap.T_cam_obj, obs_point, obs_image)
-    coarse_maps, fine_maps = [], []
-    for start in range(0, len(cap.images), 8):
-        c, f = backbone_maps(loftr, cap.images[start:start + 8])
-        coarse_maps.append(c)
-        fine_maps.append(f)
-    desc_c, desc_f, _ = average_features(np.concatenate(coarse_maps), np.concatenate(fine_maps), obs_point,
-                                         obs_image, obs_xy, len(final), tuple(cap.images.shape[1:3]))
+    desc_c, desc_f, _ = average_features(*maps(), obs_point, obs_image, obs_xy, len(final),
+                                         tuple(cap.images.shape[1:3]))
     provenance = {"builder": "sfm", "capture": str(cap.path), "weights": weights_id, "config": asdict(config),
                   "frames": list(cap.names)}
     model = ObjectModel.from_observations(final, desc_c, desc_f, obs_point, obs_image, obs_xy, frames=cap.names,

@@ -14,11 +14,10 @@ observations, which is all the estimator needs.
 from __future__ import annotations
 
 import json
-import zipfile
 from pathlib import Path
 
 import numpy as np
-from onepose_jax.sfm.object_model import ObjectModel, ObjectModelError
+from onepose_jax.sfm.object_model import ObjectModel, ObjectModelError, read_arrays
 
 
 def _anno_dir(path: Path) -> Path:
@@ -29,13 +28,7 @@ def _anno_dir(path: Path) -> Path:
 
 
 def _read_npz(path: Path) -> dict[str, np.ndarray]:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except FileNotFoundError:
-        raise ObjectModelError(f"{path}: missing (the reference writes it beside anno_3d_average.npz)") from None
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
-        raise ObjectModelError(f"{path}: cannot read ({type(err).__name__}: {err})") from None
+    arrays = read_arrays(path, missing=f"{path}: missing (the reference writes it beside anno_3d_average.npz)")
     for key in ("keypoints3d", "descriptors3d"):
         if key not in arrays:
             raise ObjectModelError(f"{path}: no {key!r} array (a reference anno_3d file has keypoints3d, "

@@ -11,7 +11,14 @@ import functools
 from collections.abc import Callable
 
 import numpy as np
-from onepose_jax.sfm.depth_solve import DepthSolution, DepthSolveConfig, Tracks, bucket, solve_depths
+from onepose_jax.sfm.depth_solve import (
+    DepthSolution,
+    DepthSolveConfig,
+    Tracks,
+    bucket,
+    point_on_ray,
+    solve_depths,
+)
 
 
 def greedy_reference_nodes(num_keypoints: list[int], obs_point: np.ndarray, obs_image: np.ndarray,
@@ -67,15 +74,15 @@ def _jitted_refine():
     return run
 
 
-def fine_match_tracks(loftr, images: np.ndarray, keypoints: list[np.ndarray], obs_point, obs_image, obs_kp,
+def fine_match_tracks(loftr, maps: tuple[np.ndarray, np.ndarray], keypoints: list[np.ndarray], obs_point, obs_image, obs_kp,
                       ref_row: np.ndarray, *, buckets: tuple[int, ...] = (128, 512, 2048),
                       progress: Callable[[int], None] | None = None) -> np.ndarray:
     """The fine-matched pixel of every non-reference observation `[M, 2]` (reference rows: their own pixel).
 
     For each reference image and each other image sharing tracks with it, LoFTR's refine mode (window 9)
-    moves the other image's keypoint (COLMAP's pixel, grid + 0.5) around the reference keypoint, from backbone
-    maps computed once per image (`LoFTR.refine_features`; the reference recomputes both per pair); the pairs'
-    points are padded to a bucket size so that every pair reuses one compiled program.
+    moves the other image's keypoint (COLMAP's pixel, grid + 0.5) around the reference keypoint, from `maps`,
+    every image's backbone maps computed once (`sfm.features.backbone_maps`; `LoFTR.refine_features`; the
+    reference recomputes both per pair); the pairs' points are padded to a bucket size so that every pair reuses one compiled program.
     """
     import jax.numpy as jnp
 
@@ -88,12 +95,9 @@ def fine_match_tracks(loftr, images: np.ndarray, keypoints: list[np.ndarray], ob
     groups: dict[tuple[int, int], list[int]] = {}
     for r in others.tolist():
         groups.setdefault((int(obs_image[ref_of_row[r]]), int(obs_image[r])), []).append(r)
-    from onepose_jax.sfm.features import backbone_maps
-
     run = _jitted_refine()
     loftr.eval()
-    maps = [backbone_maps(loftr, images[s:s + 8]) for s in range(0, len(images), 8)]  # each image's once
-    coarse, fine = np.concatenate([m[0] for m in maps]), np.concatenate([m[1] for m in maps])
+    coarse, fine = maps
     for (a, b), rows in groups.items():
         rows = np.asarray(rows)
         for start in range(0, len(rows), max(buckets)):
@@ -125,8 +129,8 @@ def refine_depths(points: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray, obs_
     obs_point, obs_image = np.asarray(obs_point, np.int64), np.asarray(obs_image, np.int64)
     n = len(points)
     if n == 0:
-        return np.zeros((0, 3)), solve_depths(Tracks(*(np.zeros((0,) + s) for s in
-                                                       ((2,), (3, 3), (4, 4), (1, 2), (1, 3, 3), (1, 4, 4), (1,), ()))))
+        empty = np.zeros(0)
+        return np.zeros((0, 3)), DepthSolution(empty, np.zeros(0, np.int32), empty, empty)
     lengths = np.bincount(obs_point, minlength=n)
     j = max(int(lengths.max()) - 1, 1)
     tgt = np.zeros((n, j, 2))
@@ -143,14 +147,8 @@ def refine_depths(points: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray, obs_
     z0 = transform_points(T_cam_obj[ref_img], points[:, None, :])[:, 0, 2]
     tracks = Tracks(obs_xy_ref[ref_row], K[ref_img], T_cam_obj[ref_img], tgt, Ks, Ts, valid, z0)
     sol = solve_depths(tracks, DepthSolveConfig() if config is None else config)
-    import jax
-    import jax.numpy as jnp
-    from onepose_jax.sfm.depth_solve import point_on_ray
-
-    with jax.enable_x64(True):
-        refined = np.asarray(point_on_ray(jnp.asarray(tracks.ref_xy), jnp.asarray(tracks.K_ref),
-                                          jnp.asarray(tracks.T_ref), jnp.asarray(sol.depth)))
-    return refined, sol
+    # numpy in, float64 numpy out (`ops.geometry` serves both)
+    return point_on_ray(tracks.ref_xy, tracks.K_ref, tracks.T_ref, sol.depth), sol
 
 
 def reproject_observations(points: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray, obs_point, obs_image) -> np.ndarray:

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from onepose_jax.data.scenes import look_at
 from onepose_jax.ops.geometry import project, project_points, transform_points
 from onepose_jax.sfm.depth_solve import (
     DepthSolveConfig,
@@ -17,20 +18,10 @@ from onepose_jax.sfm.depth_solve import (
 )
 
 
-def _look_at(c):
-    z = -c / np.linalg.norm(c)
-    x = np.cross([0, 0, 1.0], z)
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, np.cross(z, x), z])
-    T[:3, 3] = -T[:3, :3] @ c
-    return T
-
-
 def _tracks(n=40, views=5, noise=0.5, seed=0, ragged=True):
     rng = np.random.default_rng(seed)
     K = np.array([[500.0, 0, 256], [0, 500.0, 256], [0, 0, 1]])
-    cams = np.stack([_look_at(np.array([np.cos(a), np.sin(a), 0.4]) * 0.8) for a in np.linspace(0, 1.0, views + 1)])
+    cams = np.stack([look_at(np.array([np.cos(a), np.sin(a), 0.4]) * 0.8, np.zeros(3)) for a in np.linspace(0, 1.0, views + 1)])
     X = rng.uniform(-0.1, 0.1, (n, 3))
     uv = np.stack([project_points(K, T, X) for T in cams], 1)
     # the targets as the residual projects (with the reference's 1e-4 guard), so exact data has its optimum at

@@ -161,12 +161,13 @@ def test_cached_backbone_coarse_matching_equals_matching_pair_by_pair(small_capt
     """Each image's backbone once, pairs batched: the same matches as LoFTR's own coarse mode pair by pair."""
     import jax.numpy as jnp
     from onepose_jax.nets.pretrained import load_loftr
+    from onepose_jax.sfm.features import backbone_maps
     from onepose_jax.sfm.reconstruct import ReconstructConfig, coarse_match_pairs, read_capture
 
     cap = read_capture(small_capture, ReconstructConfig(down_ratio=1))
     loftr, _ = load_loftr()
     pairs = np.array([[0, 1], [1, 0], [2, 4], [5, 6], [7, 3]])
-    cached = coarse_match_pairs(loftr, cap.images, pairs, None, batch=2)
+    cached = coarse_match_pairs(loftr, backbone_maps(loftr, cap.images, chunk=3), pairs, None, batch=2)
     for (i, j), got in zip(pairs, cached, strict=True):
         m = loftr.match_coarse_only(jnp.asarray(cap.images[i][None, ..., None]), jnp.asarray(cap.images[j][None, ..., None]))
         v = np.asarray(m.valid[0])
