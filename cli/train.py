@@ -128,21 +128,26 @@ def _build_matcher(args):
         load_feature_loftr,
         make_matcher_data,
         make_matcher_loss,
+        make_matcher_validate,
     )
 
     config = _preset(args.preset)
     # the captures first (every frame decoded and checked): bad input fails before a network is built
     if not args.task.captures:
         raise UsageError("onepose train matcher needs --task.captures (rendered object folders)")
-    for capture in args.task.captures:
+    for capture in (*args.task.captures, *args.task.val_captures):
         RenderedViews(read_object(capture).sequence_dirs)
     loftr = load_feature_loftr(args.task.loftr, args.task.loftr_preset, args.train.seed)
     data = make_matcher_data(args.task, loftr)
     model = OnePosePlusMatcher(config, rngs=nnx.Rngs(args.train.seed))
     if args.task.init_backbone:
         init_backbone_from(model, loftr)  # OnePose++ starts its backbone from the SfM LoFTR (SPEC 3)
-    task = Task(make_matcher_loss(args.task), data, None)
-    cfg = dataclasses.replace(args.train, val_every=0, best_metric=None)
+    validate, cfg = None, args.train
+    if args.task.val_captures and cfg.val_every:
+        validate = make_matcher_validate(args.task, loftr)
+    else:
+        cfg = dataclasses.replace(cfg, val_every=0, best_metric=None)
+    task = Task(make_matcher_loss(args.task), data, validate)
     extra = {"network": "matcher", "preset": args.preset, "model_config": encode_config(config),
              "task": encode_config(args.task)}
     return model, task, cfg, extra

@@ -155,3 +155,44 @@ def homography_pair(photo: np.ndarray, rng: np.random.Generator, size: int, conf
     image0 = warp_antialiased(photo, A0, size)
     image1 = warp_antialiased(photo, H @ A0, size)
     return Pair(image0=image0, image1=image1, **homography_to_planar(H, size), H_0to1=H, name=name)
+
+
+# ---------------------------------------------------------------------- OnePose++'s query warps (SPEC 3)
+
+
+def _similarity(angle_deg: float, tx: float, ty: float, s: float) -> np.ndarray:
+    c, n = s * np.cos(np.radians(angle_deg)), s * np.sin(np.radians(angle_deg))
+    return np.array([[c, -n, tx], [n, c, ty], [0.0, 0.0, 1.0]])
+
+
+def homography_sap(h: int, w: int, angle_deg: float = 0.0, tx: float = 0.0, ty: float = 0.0, scale: float = 1.0,
+                   k0: float = 1.0, k1: float = 0.0, v0: float = 0.0, v1: float = 0.0) -> np.ndarray:
+    """A similarity-affinity-perspective homography [3, 3] of an h x w image, in pixels: the image centred and
+    scaled by max(w, h) / 2 to about [-1, 1], then H_S (rotation `angle_deg`, shift (tx, ty), zoom `scale`)
+    H_A (squeeze k0, skew k1) H_P (perspective v0, v1, the last row), and mapped back (OnePose++'s
+    `sample_homo.py` parametrisation)."""
+    half = max(w / 2, h / 2)
+    to_unit = _similarity(0, 0, 0, 1 / half) @ _similarity(0, -w / 2, -h / 2, 1)
+    from_unit = _similarity(0, w / 2, h / 2, 1) @ _similarity(0, 0, 0, half)
+    affine = np.array([[k0, k1, 0.0], [0.0, 1 / k0, 0.0], [0.0, 0.0, 1.0]])
+    persp = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [v0, v1, 1.0]])
+    return from_unit @ _similarity(angle_deg, tx, ty, scale) @ affine @ persp @ to_unit
+
+
+def sample_homography_sap(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """OnePose++'s random query warp (SPEC 3): angle U(-180, 180), shift U(-0.25, 0.25)^2, zoom U(0.25, 1),
+    skew U(-0.1, 0.1), perspective U(-0.5, 0.5)^2 (no squeeze), drawn from `rng` in that order."""
+    angle = rng.uniform(-180, 180)
+    tx, ty = rng.uniform(-0.25, 0.25, 2)
+    scale = rng.uniform(0.25, 1)
+    k1 = rng.uniform(-0.1, 0.1)
+    v0, v1 = rng.uniform(-0.5, 0.5, 2)
+    return homography_sap(h, w, angle, tx, ty, scale, 1.0, k1, v0, v1)
+
+
+def warp_query(image: np.ndarray, K: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A query view warped by H (pixels to pixels, OpenCV centres): the image (bilinear, black outside) and the
+    intrinsics `H K` that project object points straight into the warped image (up to the homogeneous scale)."""
+    h, w = image.shape[:2]
+    out = cv2.warpPerspective(image, H, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return out, H @ K

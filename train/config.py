@@ -177,7 +177,7 @@ MATCHER_TINY_TRAIN = TrainConfig(
     optim=OptimConfig(lr=8e-4, weight_decay=0.1, schedule="multistep", milestones_steps=(3000, 6000),
                       gamma=0.5, clip_norm=0.5, accum_steps=2),
     batch_size=2, max_steps=10_000, seed=12345, workdir="runs/matcher_tiny", log_every=10, ckpt_every=100,
-    keep_last=3, progress=False,
+    keep_last=3, val_every=200, best_metric="val_correct_per_frame", best_mode="max", progress=False,
 )
 
 #: Every training preset by name; `train_preset(name)` looks one up.

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -30,14 +31,27 @@ from onepose_jax.train.supervision_3d import Supervision3DConfig, supervision_3d
 class MatcherTaskConfig:
     """captures: rendered object folders (the query views); models: saved object model folders, one per capture
     (default: ground-truth models from the rendered depth, `sfm.gt_model`); loftr: the LoFTR whose backbone gives
-    the point features of ground-truth models (a shipped
-    name of `nets.pretrained`, a saved model folder, or "random" for a seeded random `loftr_preset`, for
-    smoke tests); size: query / reference crop side; ref_every, grid_stride: the ground-truth model's reference
-    views (every k-th frame of the first sequence) and grid spacing; max_points: points per object (a
-    ground-truth model is cut to it, every model is padded to it); num_fine: GT matches per query supervising the fine stage; fine_weight: 0.25
-    (SPEC 3); visibility_rel: relative depth margin of the visibility tests; init_backbone: start the
-    matcher's backbone from the LoFTR's (as OnePose++ does from LoFTR_wsize9); data_seed: point subsets of
-    ground-truth models."""
+    the point features of ground-truth models (a shipped name of `nets.pretrained`, a saved model folder, or
+    "random" for a seeded random `loftr_preset`, for smoke tests); size: query / reference crop side; ref_every,
+    grid_stride: the ground-truth model's reference views (every k-th frame of the first sequence) and grid
+    spacing; max_points: points per sample (a larger cloud keeps the query's observed points and a random
+    subset of the others, as the reference does); num_fine: GT matches per query supervising the fine stage;
+    fine_weight: 0.25 (SPEC 3); visibility_rel: relative depth margin of the visibility tests; init_backbone:
+    start the matcher's backbone from the LoFTR's (as OnePose++ does from LoFTR_wsize9); data_seed: point
+    subsets of ground-truth models.
+
+    observed: which points a query sees. "sfm": the query is one of the model's reference images and sees the
+    points whose tracks observe it (the reference's protocol, SPEC 3); "depth": every frame of every sequence
+    is a query and sees the points the depth test keeps (`ops.geometry.points_visible`); "auto": "sfm" for
+    saved models, "depth" for ground-truth models. warp: the reference's `train_image_warp_adapt` (twice the
+    samples; each odd one is its query warped by a random homography, `data.homography.sample_homography_sap`,
+    its K replaced by H K). pad: "mask" pads clouds with masked points (`valid3d`); "random" is the reference's
+    padding with random points U(-0.5, 0.5)^3 m and descriptors of ones that the network sees as real (they
+    also enter the point normalisation, so a cloud is normalised differently in training and at inference).
+
+    val_captures / val_models: held-out objects (and their saved models, one per capture; default: ground-truth
+    models) whose test sequence validates: `val_frames` frames each, 2D-3D match precision at `val_px` under the
+    true pose (`eval.match_2d3d`) with coarse threshold `val_thr` (None = the network config's)."""
 
     captures: tuple[str, ...] = ()
     models: tuple[str, ...] = ()
@@ -52,10 +66,21 @@ class MatcherTaskConfig:
     visibility_rel: float = 0.03
     init_backbone: bool = True
     data_seed: int = 0
+    observed: Literal["auto", "sfm", "depth"] = "auto"
+    warp: bool = True
+    pad: Literal["mask", "random"] = "mask"
+    val_captures: tuple[str, ...] = ()
+    val_models: tuple[str, ...] = ()
+    val_frames: int = 8
+    val_px: float = 3.0
+    val_thr: float | None = None
 
     def __post_init__(self) -> None:
         require_image_side(self)
-        require_at_least(self, 1, "ref_every", "grid_stride", "max_points", "num_fine")
+        require_at_least(self, 1, "ref_every", "grid_stride", "max_points", "num_fine", "val_frames")
+        if self.val_models and len(self.val_models) != len(self.val_captures):
+            raise ValueError(f"--task.val-models names {len(self.val_models)} object models for "
+                             f"{len(self.val_captures)} validation captures: give one per capture, in the same order")
 
 
 def matcher_loss(model: nnx.Module, batch: dict, key: jax.Array, config: MatcherTaskConfig):
@@ -127,29 +152,36 @@ class MatcherSamples:
     """DataSource of 2D-3D training samples: query views of rendered captures and their objects' models.
 
     capture_dirs: object folders with depth (data/synth), the query views; loftr: the feature LoFTR (eval
-    mode) of ground-truth models. Each object's model is `config.models[o]` (a saved `sfm.ObjectModel`
+    mode) of ground-truth models (None with saved models). Each object's model is `config.models[o]` (a saved `sfm.ObjectModel`
     folder, e.g. from SfM) or, without models, the ground-truth model built from its rendered depth
-    (`sfm.gt_model`). Sample k is query frame k of the list of (sequence, frame) over every sequence of
-    every object; its `observed` points are those the query view sees (`ops.geometry.points_visible`).
+    (`sfm.gt_model`). The queries and the points each one sees follow `config.observed` (the model's reference
+    images and their SfM tracks, or every frame and the depth test); with `config.warp` sample 2k is query k
+    and sample 2k + 1 the same query under a random homography. Each sample's cloud has `max_points` rows:
+    a larger model keeps the query's observed points and a seeded random subset of the others, a smaller one
+    is padded (`config.pad`).
     """
 
-    def __init__(self, capture_dirs, loftr: nnx.Module, config: MatcherTaskConfig = MatcherTaskConfig()) -> None:
+    def __init__(self, capture_dirs, loftr: nnx.Module | None,
+                 config: MatcherTaskConfig = MatcherTaskConfig()) -> None:
         from onepose_jax.data.onepose import read_object
         from onepose_jax.data.views import RenderedViews
-        from onepose_jax.nets.points import pad_points
         from onepose_jax.sfm.gt_model import GroundTruthModelConfig, ground_truth_model
         from onepose_jax.sfm.object_model import ObjectModel
 
+        if loftr is None and not config.models:
+            raise ValueError("ground-truth models need the feature LoFTR (or give saved models: --task.models)")
         if not capture_dirs:
             raise ValueError("MatcherSamples needs at least one rendered object folder (--task.captures)")
         if config.models and len(config.models) != len(capture_dirs):
             raise ValueError(f"--task.models names {len(config.models)} object models for {len(capture_dirs)} "
                              "captures: give one per capture, in the same order")
         self.config = config
-        self.objects = []  # (views, ObjectModel, its PaddedPoints)
-        self.queries = []  # (object, sequence, frame)
+        self.objects = []  # (views, ObjectModel)
+        self.queries = []  # (object, sequence, frame, indices of the observed points or None: depth test)
+        mode = config.observed if config.observed != "auto" else ("sfm" if config.models else "depth")
         for o, obj_dir in enumerate(capture_dirs):
-            views = RenderedViews(read_object(obj_dir).sequence_dirs)
+            capture = read_object(obj_dir)
+            views = RenderedViews(capture.sequence_dirs)
             if config.models:
                 model = ObjectModel.load(config.models[o])
             else:
@@ -157,37 +189,133 @@ class MatcherSamples:
                                                 grid_stride=config.grid_stride, max_points=config.max_points,
                                                 visibility_rel=config.visibility_rel, seed=(config.data_seed, o))
                 model = ground_truth_model(views, loftr, gt_cfg)
-            if model.num_points > config.max_points:
-                raise ValueError(f"object model of {obj_dir} has {model.num_points} points, more than "
-                                 f"max_points={config.max_points}")
-            # padded once per object: every sample of the object shares the same cloud
-            self.objects.append((views, model, pad_points(model.points, model.desc_coarse, model.desc_fine,
-                                                          config.max_points)))
-            for s, seq in enumerate(views.sequences):
-                self.queries += [(o, s, i) for i in range(len(seq))]
+            self.objects.append((views, model))
+            if mode == "depth":
+                for s, seq in enumerate(views.sequences):
+                    self.queries += [(o, s, i, None) for i in range(len(seq))]
+                continue
+            where = {p.relative_to(capture.path).as_posix(): (s, i)
+                     for s, seq in enumerate(views.sequences) for i, p in enumerate(seq.image_paths)}
+            for f, name in enumerate(model.frames):
+                if name not in where:
+                    raise ValueError(f"object model {config.models[o] if config.models else obj_dir}: reference "
+                                     f"image {name} is not a frame of {obj_dir} (a model of another capture?)")
+                self.queries.append((o, *where[name], model.observed_in(f)))
+            if not model.frames:
+                raise ValueError(f"object model of {obj_dir} lists no reference images: --task.observed sfm "
+                                 "needs its tracks (use --task.observed depth)")
 
     def __len__(self) -> int:
-        return len(self.queries)
+        return len(self.queries) * (2 if self.config.warp else 1)
 
     def load(self, indices: np.ndarray, seeds: np.ndarray) -> dict:
         """Samples `indices` [n] stacked: image [n, S, S], keypoints3d [n, P, 3], desc3d_coarse [n, P, Cc],
-        desc3d_fine [n, P, Cf], valid3d / observed [n, P], K [n, 3, 3], T_cam_obj [n, 4, 4] (P = max_points)."""
-        out = []
-        for k in np.asarray(indices):
-            o, s, i = self.queries[int(k)]
-            views, model, pad = self.objects[o]
-            q = views.view(s, i, self.config.size)
-            _, observed = points_visible(model.points, q["T_cam_obj"], q["K"], q["depth"],
-                                         rel_thr=self.config.visibility_rel)
-            obs = np.zeros(self.config.max_points, bool)
-            obs[: model.num_points] = observed
-            out.append({"image": q["image"].astype(np.float32), "keypoints3d": pad.keypoints3d,
-                        "desc3d_coarse": pad.desc3d_coarse, "desc3d_fine": pad.desc3d_fine, "valid3d": pad.valid,
-                        "observed": obs, "K": q["K"].astype(np.float32),
-                        "T_cam_obj": q["T_cam_obj"].astype(np.float32)})
+        desc3d_fine [n, P, Cf], valid3d / observed [n, P], K [n, 3, 3], T_cam_obj [n, 4, 4] (P = max_points);
+        seeds [n, ...] draw each sample's point subset, padding and homography."""
+        out = [self._sample(int(k), np.random.default_rng(np.asarray(seed).reshape(-1).tolist()))
+               for k, seed in zip(np.asarray(indices), np.asarray(seeds), strict=True)]
         return {key: np.stack([x[key] for x in out]) for key in out[0]}
+
+    def _sample(self, k: int, rng: np.random.Generator) -> dict:
+        from onepose_jax.data.homography import sample_homography_sap, warp_query
+
+        cfg = self.config
+        warped = cfg.warp and k % 2 == 1
+        o, s, i, seen = self.queries[k // 2 if cfg.warp else k]
+        views, model = self.objects[o]
+        q = views.view(s, i, cfg.size)
+        observed = np.zeros(model.num_points, bool)
+        if seen is None:
+            observed = points_visible(model.points, q["T_cam_obj"], q["K"], q["depth"], rel_thr=cfg.visibility_rel)[1]
+        else:
+            observed[seen] = True
+        rows = _point_rows(observed, cfg.max_points, rng)
+        pts, dc, df = model.points[rows], model.desc_coarse[rows], model.desc_fine[rows]
+        obs = np.zeros(cfg.max_points, bool)
+        obs[: len(rows)] = observed[rows]
+        valid = np.zeros(cfg.max_points, bool)
+        valid[: len(rows)] = True
+        n_pad = cfg.max_points - len(rows)
+        if cfg.pad == "random":  # the reference's: random points the network takes for real ones
+            pad_pts, pad_val, valid[:] = rng.uniform(-0.5, 0.5, (n_pad, 3)), 1.0, True
+        else:
+            pad_pts, pad_val = np.zeros((n_pad, 3)), 0.0
+        image, K = q["image"], q["K"]
+        if warped:
+            image, K = warp_query(image, K, sample_homography_sap(rng, *image.shape))
+        return {"image": image.astype(np.float32),
+                "keypoints3d": np.concatenate([pts, pad_pts]).astype(np.float32),
+                "desc3d_coarse": np.concatenate([dc, np.full((n_pad, dc.shape[1]), pad_val)]).astype(np.float32),
+                "desc3d_fine": np.concatenate([df, np.full((n_pad, df.shape[1]), pad_val)]).astype(np.float32),
+                "valid3d": valid, "observed": obs, "K": K.astype(np.float32),
+                "T_cam_obj": q["T_cam_obj"].astype(np.float32)}
+
+
+def _point_rows(observed: np.ndarray, size: int, rng: np.random.Generator) -> np.ndarray:
+    """Rows of a cloud for one sample of at most `size` points: all of them when they fit; otherwise every
+    observed point (a random `size` of them when even those do not fit) and a random subset of the others,
+    shuffled (the reference keeps the matched points and draws the rest with replacement; here without)."""
+    n = len(observed)
+    if n <= size:
+        return np.arange(n)
+    seen, other = np.flatnonzero(observed), np.flatnonzero(~observed)
+    if len(seen) >= size:
+        return rng.permutation(rng.choice(seen, size, replace=False))
+    return rng.permutation(np.concatenate([seen, rng.choice(other, size - len(seen), replace=False)]))
 
 
 def make_matcher_data(config: MatcherTaskConfig, loftr: nnx.Module) -> MatcherSamples:
     """The matcher's DataSource over `config.captures` with point features from `loftr`."""
     return MatcherSamples(config.captures, loftr, config)
+
+
+# ------------------------------------------------------------------------------------------- validation
+
+
+def validation_objects(config: MatcherTaskConfig, loftr: nnx.Module) -> list[tuple[str, object, list]]:
+    """(name, object model, held-out queries) of each validation capture: its saved model (`val_models`) or
+    its ground-truth model, and `val_frames` frames of its test (last) sequence (`eval.match_2d3d`)."""
+    from onepose_jax.data.onepose import read_object
+    from onepose_jax.data.views import RenderedViews
+    from onepose_jax.eval.match_2d3d import heldout_queries
+    from onepose_jax.sfm.gt_model import GroundTruthModelConfig, ground_truth_model
+    from onepose_jax.sfm.object_model import ObjectModel
+
+    out = []
+    for o, cap in enumerate(config.val_captures):
+        if config.val_models:
+            model = ObjectModel.load(config.val_models[o])
+        else:
+            views = RenderedViews(read_object(cap).sequence_dirs[:1])
+            model = ground_truth_model(views, loftr, GroundTruthModelConfig(
+                ref_every=config.ref_every, size=config.size, grid_stride=config.grid_stride,
+                max_points=config.max_points, visibility_rel=config.visibility_rel, seed=(config.data_seed, o)))
+        out.append((Path(cap).name, model, heldout_queries(cap, config.val_frames, config.size)))
+    return out
+
+
+def make_matcher_validate(config: MatcherTaskConfig, loftr: nnx.Module, objects: list | None = None):
+    """`validate(model, step) -> {metric: float}`: 2D-3D match quality on the held-out objects' test frames
+    (`eval.match_2d3d`): `val_precision`, `val_matches_per_frame`, `val_correct_per_frame` over all objects
+    and `val_correct_per_frame/<object>` each."""
+    from onepose_jax.eval.match_2d3d import match_quality_2d3d, matcher_2d3d
+
+    objs = validation_objects(config, loftr) if objects is None else objects
+    if not objs:
+        raise ValueError("matcher validation needs --task.val-captures (held-out rendered objects)")
+
+    def validate(model, step):
+        rows = []
+        out = {}
+        for name, obj_model, queries in objs:
+            report = match_quality_2d3d(matcher_2d3d(model, obj_model, config.val_thr),
+                                        queries, config.val_px)
+            rows += report["per_frame"]
+            out[f"val_correct_per_frame/{name}"] = report["summary"]["correct_per_frame"]
+        n, c = sum(r["matches"] for r in rows), sum(r["correct"] for r in rows)
+        out.update({"val_precision": c / n if n else 0.0, "val_matches_per_frame": n / len(rows),
+                    "val_correct_per_frame": c / len(rows)})
+        return out
+
+    return validate
+

@@ -65,7 +65,7 @@ def supervision_3d(
     """2D-3D ground truth: project object-frame points [N, 3] with the query's K [3, 3] (`intrin_ba`) and pose
     T_cam_obj [4, 4] into an image of `image_hw` = (H, W) and assign each to its coarse cell (SPEC 3).
 
-    valid3d [N]: real (not padded) points. observed [N]: the image's 2D-3D assignment (the reference only
+    K may be a warped query's `H K` (a homography after the projection). valid3d [N]: real (not padded) points. observed [N]: the image's 2D-3D assignment (the reference only
     projects the points SfM saw in this image; without it every point counts as observed). Points at or
     behind the camera never match (the reference's observed points are always in front).
     """
@@ -87,9 +87,12 @@ def supervision_3d(
         raise ValueError(f"image {image_hw} is smaller than one coarse cell of stride {s}")
     dtype = jnp.result_type(keypoints3d.dtype, jnp.float32)
     pts_cam = transform_points(jnp.asarray(T_cam_obj, dtype), keypoints3d.astype(dtype))
-    kpts2d, z = project(jnp.asarray(K, dtype), pts_cam, z_eps=config.z_eps)
+    K = jnp.asarray(K, dtype)
+    kpts2d, z = project(K, pts_cam, z_eps=config.z_eps)
 
-    ok = z > 0
+    # in front of the camera and, for a K that includes a homography (a warped query, H K), on the image's
+    # side of its horizon (the last row of K is (0, 0, 1) otherwise, and this is z > 0 again)
+    ok = (z > 0) & (pts_cam @ K[2] > 0)
     if valid3d is not None:
         ok = ok & jnp.asarray(valid3d, bool)
     if observed is not None:

@@ -128,7 +128,7 @@ def calibrated_loftr(capture, seed: int = 0) -> LoFTR:
     return loftr
 
 
-TASK = MatcherTaskConfig(loftr="random", size=S, ref_every=2, grid_stride=8, max_points=128, num_fine=16)
+TASK = MatcherTaskConfig(loftr="random", size=S, ref_every=2, grid_stride=8, max_points=128, num_fine=16, warp=False)
 
 
 def test_samples_hold_a_padded_cloud_seen_by_the_query(capture):
@@ -150,6 +150,90 @@ def test_samples_hold_a_padded_cloud_seen_by_the_query(capture):
         assert (uv > -1).all() and (uv < S).all()
     assert np.isfinite(b["desc3d_coarse"]).all() and b["desc3d_coarse"][0, :n].std(0).mean() > 0
 
+
+
+@pytest.fixture(scope="module")
+def saved_model(capture, tmp_path_factory):
+    """The capture's ground-truth model (features of a random LoFTR), saved: a model with tracks, as SfM writes."""
+    from onepose_jax.data.onepose import read_object
+    from onepose_jax.data.views import RenderedViews
+    from onepose_jax.sfm.gt_model import GroundTruthModelConfig, ground_truth_model
+
+    from ..nets._load import numpy_init
+
+    views = RenderedViews(read_object(capture).sequence_dirs)
+    model = ground_truth_model(views, numpy_init(LoFTR, LOFTR_SFM_TINY, 0),
+                               GroundTruthModelConfig(ref_every=2, size=S, grid_stride=8, max_points=300))
+    return model.save(tmp_path_factory.mktemp("model") / "cereal")
+
+
+def test_sfm_mode_queries_the_model_images_with_their_tracks(capture, saved_model):
+    from onepose_jax.sfm.object_model import ObjectModel
+
+    model = ObjectModel.load(saved_model)
+    most = max(len(model.observed_in(k)) for k in range(len(model.frames)))
+    size = (most + model.num_points) // 2
+    assert 0 < most < size < model.num_points  # more points than a sample holds: a subset per sample
+    cfg = dataclasses.replace(TASK, models=(str(saved_model),), warp=False, max_points=size)
+    src = MatcherSamples([capture], None, cfg)
+    assert len(src) == len(model.frames) == 4  # the reference images (every 2nd frame of the first sequence)
+    seeds = np.arange(12).reshape(4, 3)
+    b = src.load(np.arange(4), seeds)
+    for k in range(4):
+        seen = model.observed_in(k)
+        # every point the image observed is in the sample, flagged observed, and nothing else is
+        rows = [int(np.flatnonzero((model.points == x).all(1))[0]) for x in b["keypoints3d"][k]]
+        assert len(set(rows)) == size and b["valid3d"][k].all()
+        assert set(np.asarray(rows)[b["observed"][k]]) == set(seen.tolist())
+        # its GT pose is the frame's: the observed points project near the track's pixels (crop -> view)
+        X = model.points[seen]
+        T, K = b["T_cam_obj"][k], b["K"][k]
+        pc = X @ T[:3, :3].T + T[:3, 3]
+        uv = (pc @ K.T)[:, :2] / (pc @ K.T)[:, 2:]
+        assert (uv > -1).all() and (uv < S).all()
+    again = src.load(np.arange(4), seeds)
+    np.testing.assert_array_equal(again["keypoints3d"], b["keypoints3d"])  # seeded subsets
+
+
+def test_warped_samples_and_random_padding(capture, saved_model):
+    cfg = dataclasses.replace(TASK, models=(str(saved_model),), max_points=512, pad="random", warp=True)
+    src = MatcherSamples([capture], None, cfg)
+    assert len(src) == 8  # each reference image plain and warped
+    b = src.load(np.array([2, 3]), np.array([[0, 0, 7], [0, 0, 7]]))
+    plain, warped = (dict((key, v[k]) for key, v in b.items()) for k in (0, 1))
+    np.testing.assert_array_equal(plain["T_cam_obj"], warped["T_cam_obj"])
+    np.testing.assert_array_equal(plain["observed"], warped["observed"])
+    assert np.abs(plain["K"] - warped["K"]).max() > 1e-3 and np.abs(plain["image"] - warped["image"]).max() > 0.1
+    n = int(np.sum(~np.all(plain["desc3d_coarse"] == 1, axis=1)))  # the real points
+    assert 0 < n < 512 and plain["valid3d"].all()  # the reference's padding: random points that look real
+    pad = plain["keypoints3d"][n:]
+    assert np.abs(pad).max() <= 0.5 and pad.std() > 0.1 and not plain["observed"][n:].any()
+    assert (plain["desc3d_fine"][n:] == 1).all()
+
+
+def test_point_rows_keep_every_observed_point():
+    from onepose_jax.train.matcher_task import _point_rows
+
+    rng = np.random.default_rng(0)
+    observed = np.zeros(200, bool)
+    observed[rng.choice(200, 30, replace=False)] = True
+    rows = _point_rows(observed, 64, rng)
+    assert len(rows) == len(set(rows.tolist())) == 64 and observed[rows].sum() == 30
+    observed[:] = False
+    observed[:100] = True
+    rows = _point_rows(observed, 64, rng)
+    assert len(set(rows.tolist())) == 64 and observed[rows].all()
+    np.testing.assert_array_equal(_point_rows(observed[:50], 64, rng), np.arange(50))
+
+
+def test_a_model_of_another_capture_is_refused(capture, saved_model, tmp_path, unchecked):
+    from onepose_jax.sfm.object_model import ObjectModel
+
+    model = ObjectModel.load(saved_model)
+    other = dataclasses.replace(model, frames=tuple(f.replace("cereal-1", "duck-1") for f in model.frames))
+    path = other.save(tmp_path / "other")
+    with pytest.raises(ValueError, match=r"duck-1/color/.* is not a frame of .*0002-cereal"):
+        MatcherSamples([capture], None, dataclasses.replace(TASK, models=(str(path),)))
 
 
 # The fixed-batch check. A broken update (zero or wrong-sign gradients, lr 0, an update that is not applied)
@@ -209,9 +293,17 @@ def test_cli_trains_the_matcher(capture, tmp_path):
     argv = ["matcher", "--workdir", str(work), "--task.captures", str(capture), "--task.loftr", "random",
             "--task.size", str(S), "--task.grid-stride", "8", "--task.max-points", "128", "--task.num-fine", "8",
             "--batch-size", "2", "--max-steps", "2", "--ckpt-every", "1", "--log-every", "1", "--no-tensorboard",
-            "--no-async-checkpointing"]
+            "--no-async-checkpointing", "--task.val-captures", str(capture), "--task.val-frames", "2",
+            "--val-every", "2"]
     assert run(argv) == 0
     lines = [json.loads(s) for s in (work / "metrics.jsonl").read_text().splitlines()]
     assert [ln["step"] for ln in lines if "loss" in ln] == [1, 2]
     assert all(np.isfinite(ln["loss"]) for ln in lines if "loss" in ln)
     assert json.loads((work / "config.json").read_text())["extra"]["network"] == "matcher"
+    # the held-out 2D-3D figures of step 2 (eval.match_2d3d), and the checkpoint ranked by them
+    val = [ln for ln in lines if "val/val_correct_per_frame" in ln]
+    assert [ln["step"] for ln in val] == [2]
+    v = val[0]
+    assert 0.0 <= v["val/val_precision"] <= 1.0 and v["val/val_matches_per_frame"] >= v["val/val_correct_per_frame"]
+    assert v[f"val/val_correct_per_frame/{capture.name}"] == v["val/val_correct_per_frame"]
+    assert run(["export", "--workdir", str(work), "--out", str(tmp_path / "best")]) == 0

@@ -1,0 +1,129 @@
+"""2D-3D match quality: how many of a matcher's query-to-point matches are right under the true pose.
+
+A 2D-3D matcher takes one query view and returns matches between object-model points and query pixels
+(`Matcher2D3D`: image [H, W] -> (points [k, 3] object frame, pixels [k, 2] OpenCV centres)). A match is
+correct when its point, projected with the view's true pose and intrinsics, lands within `px` pixels of the
+matched pixel; a point at or behind the camera is a wrong match. Per frame and over a set of frames:
+precision = correct / matches, matches per frame and correct matches per frame (the figure that rewards both).
+
+The held-out protocol (`heldout_queries`): evenly spaced frames of a capture's test (last) sequence, as the
+object-centric crops of `color/` (the reference's GT-box crops, SPEC 4) resized to the network's side.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from jaxtyping import Float
+from onepose_jax.ops.geometry import project, transform_points
+
+
+@dataclass(frozen=True, eq=False)
+class Query2D3D:
+    """One query view with its ground truth: image [H, W] float32 in [0, 1], K [3, 3] of that image,
+    T_cam_obj [4, 4] the true pose; name identifies the frame in reports."""
+
+    image: Float[np.ndarray, "H W"]
+    K: Float[np.ndarray, "3 3"]
+    T_cam_obj: Float[np.ndarray, "4 4"]
+    name: str = ""
+
+
+#: image [H, W] -> (matched object points [k, 3], matched query pixels [k, 2])
+Matcher2D3D = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+def reprojection_errors(points_obj: Float[np.ndarray, "k 3"], pixels: Float[np.ndarray, "k 2"],
+                        K: Float[np.ndarray, "3 3"], T_cam_obj: Float[np.ndarray, "4 4"]) -> Float[np.ndarray, " k"]:
+    """Pixel distance `[k]` between each point's projection under the true pose and its matched pixel;
+    infinite for a point at or behind the camera."""
+    points_obj = np.asarray(points_obj, np.float64).reshape(-1, 3)
+    pixels = np.asarray(pixels, np.float64).reshape(-1, 2)
+    if len(points_obj) != len(pixels):
+        raise ValueError(f"{len(points_obj)} matched points but {len(pixels)} matched pixels")
+    uv, z = project(np.asarray(K, np.float64), transform_points(np.asarray(T_cam_obj, np.float64), points_obj))
+    err = np.linalg.norm(uv - pixels, axis=-1)
+    return np.where(z > 0, err, np.inf)
+
+
+def match_quality_2d3d(match: Matcher2D3D, queries: Sequence[Query2D3D], px: float = 3.0) -> dict[str, Any]:
+    """Run `match` on every query; returns {"per_frame": [{name, matches, correct, precision, seconds}],
+    "summary": {frames, matches, correct, precision (over all matches; 0 without any), matches_per_frame,
+    correct_per_frame, seconds_per_frame}}."""
+    if not queries:
+        raise ValueError("match_quality_2d3d needs at least one query view")
+    rows = []
+    for q in queries:
+        t0 = time.perf_counter()
+        pts, pix = match(q.image)
+        seconds = time.perf_counter() - t0
+        err = reprojection_errors(pts, pix, q.K, q.T_cam_obj)
+        n, c = int(len(err)), int(np.sum(err < px))
+        rows.append({"name": q.name, "matches": n, "correct": c, "precision": c / n if n else 0.0,
+                     "seconds": seconds})
+    n = sum(r["matches"] for r in rows)
+    c = sum(r["correct"] for r in rows)
+    summary = {"frames": len(rows), "matches": n, "correct": c, "precision": c / n if n else 0.0,
+               "matches_per_frame": n / len(rows), "correct_per_frame": c / len(rows),
+               "seconds_per_frame": float(np.mean([r["seconds"] for r in rows]))}
+    return {"per_frame": rows, "summary": summary}
+
+
+def heldout_queries(capture_dir: str | Path, n: int, size: int, sequence: int = -1) -> list[Query2D3D]:
+    """`n` evenly spaced frames (all when fewer) of sequence `sequence` (default the last: the test sequence of
+    a rendered capture) of a rendered object folder, as [size, size] object-centric crops with their K and
+    true pose (`data.views.RenderedViews.view`)."""
+    from onepose_jax.data.onepose import read_object
+    from onepose_jax.data.views import RenderedViews
+
+    if n < 1:
+        raise ValueError(f"heldout_queries needs n >= 1 frames, got {n}")
+    views = RenderedViews(read_object(capture_dir).sequence_dirs)
+    s = range(len(views.sequences))[sequence]
+    seq = views.sequences[s]
+    frames = np.unique(np.linspace(0, len(seq) - 1, min(n, len(seq))).round().astype(int))
+    out = []
+    for i in frames.tolist():
+        v = views.view(s, i, size)
+        out.append(Query2D3D(v["image"].astype(np.float32), v["K"], v["T_cam_obj"],
+                             f"{Path(capture_dir).name}/{seq.path.name}/{seq.names[i]}"))
+    return out
+
+
+@functools.cache
+def _matcher_forward():
+    """The jitted matcher forward, built once (shared by every model of one structure and input shape)."""
+    from flax import nnx
+
+    def forward(m, image, kp, dc, df, valid, thr):
+        out = m(image, kp, dc, df, valid, thr=thr)
+        return out.mkpts_3d, out.mkpts_query_f, out.valid
+
+    return nnx.jit(forward, static_argnames="thr")
+
+
+def matcher_2d3d(matcher, model, thr: float | None = None, size: int | None = None) -> Matcher2D3D:
+    """A `nets.matcher.OnePosePlusMatcher` (eval mode) and an `sfm.ObjectModel` as a `Matcher2D3D`: the
+    model's points padded once (to `size`, default `nets.points.point_bucket`), one query per call; thr: the
+    coarse threshold (None = the network config's)."""
+    import jax.numpy as jnp
+    from onepose_jax.nets.points import pad_points
+
+    pad = pad_points(model.points, model.desc_coarse, model.desc_fine, size)
+    args = [jnp.asarray(x)[None] for x in pad]
+    forward = _matcher_forward()
+
+    def match(image: np.ndarray):
+        if image.ndim != 2 or image.shape[0] % 8 or image.shape[1] % 8:
+            raise ValueError(f"the matcher needs a grayscale image with sides multiple of 8, got {image.shape}")
+        x = jnp.asarray(image, jnp.float32)[None, :, :, None]
+        pts, pix, valid = (np.asarray(a)[0] for a in forward(matcher, x, *args, thr=thr))
+        return pts[valid], pix[valid]
+
+    return match
