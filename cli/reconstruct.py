@@ -42,6 +42,8 @@ class ReconstructArgs:
     """two-view verification: COLMAP's RANSAC (the reference's) or the epipolar test under the known poses"""
     no_refine: bool = False
     """skip the fine matching and depth solve (the coarse model only)"""
+    image_size: int | None = None
+    """resize the square crops to this side before matching (None: as they are; 256 is 4x faster than 512)"""
     force: bool = False
     """redo every stage even when its output is there"""
     no_progress: bool = False
@@ -70,7 +72,7 @@ def run(argv: list[str]) -> int:
 
     config = ReconstructConfig(sequences=args.sequences, down_ratio=args.down_ratio, covis_num=args.covis_num,
                                every_neighbour=args.every_neighbour, verification=args.verification,
-                               refine=not args.no_refine)
+                               refine=not args.no_refine, image_size=args.image_size)
     read_capture(args.capture, config)  # the capture is checked before a network loads
     model, _ = load_loftr_model(args.weights)
     folder = args.weights if args.weights is not None else weights_path("loftr_sfm_tiny")

@@ -46,7 +46,9 @@ class ReconstructConfig:
     (SPEC 2.1); every_neighbour: the k nearest valid images as pairs instead of the reference's unsorted
     partition (for short captures); coarse_thr: LoFTR's coarse threshold (None: the checkpoint's); verification:
     'colmap' (the reference's RANSAC) or 'known-poses'; refine: run the fine stage and depth solve;
-    box_filter / max_points / merge_dist: the post-processing (SPEC 2.5)."""
+    box_filter / max_points / merge_dist: the post-processing (SPEC 2.5); image_size: resize the square
+    `color/` crops to this side before matching (None: as they are; the model's observations stay in `color/`
+    pixels)."""
 
     sequences: tuple[int, ...] = (0,)
     down_ratio: int = 5
@@ -60,8 +62,11 @@ class ReconstructConfig:
     box_filter: bool = True
     max_points: int = 15000
     merge_dist: float = 1e-3
+    image_size: int | None = None
 
     def __post_init__(self) -> None:
+        if self.image_size is not None and (self.image_size < 64 or self.image_size % 8):
+            raise ValueError(f"image_size must be a multiple of 8 and >= 64, got {self.image_size}")
         if self.down_ratio < 1:
             raise ValueError(f"down_ratio must be >= 1, got {self.down_ratio}")
         if not self.sequences:
@@ -73,8 +78,10 @@ class ReconstructConfig:
 
 @dataclass(frozen=True)
 class Capture:
-    """The reference images of one object: names ('<sequence>/color/<file>', relative to the object), grayscale crops [N, S, S] in [0, 1],
-    K [N, 3, 3], T_cam_obj [N, 4, 4], sequence index [N], box corners [8, 3]."""
+    """The reference images of one object: names ('<sequence>/color/<file>', relative to the object), grayscale
+    crops [N, S, S] in [0, 1], K [N, 3, 3] (of the images as held here), T_cam_obj [N, 4, 4], sequence index [N],
+    box corners [8, 3]; scale: the images' side over their `color/` files' (a resize maps x to
+    scale * x + (scale - 1) / 2)."""
 
     path: Path
     names: tuple[str, ...]
@@ -83,6 +90,7 @@ class Capture:
     T_cam_obj: np.ndarray
     sequence: np.ndarray
     box: np.ndarray
+    scale: float = 1.0
 
 
 def read_capture(obj_dir: str | Path, config: ReconstructConfig) -> Capture:
@@ -91,6 +99,7 @@ def read_capture(obj_dir: str | Path, config: ReconstructConfig) -> Capture:
 
     obj = read_object(obj_dir)
     names, images, Ks, Ts, seqs = [], [], [], [], []
+    raw = None  # the side of the files
     for s in config.sequences:
         if not 0 <= s < len(obj.sequence_dirs):
             raise ReconstructionError(f"{obj.path}: no sequence {s} (it has {len(obj.sequence_dirs)})")
@@ -99,21 +108,30 @@ def read_capture(obj_dir: str | Path, config: ReconstructConfig) -> Capture:
             img = cv2.imread(str(seq.image_paths[k]), cv2.IMREAD_GRAYSCALE)
             if img is None:
                 raise CaptureError(f"{seq.image_paths[k]}: image cannot be decoded")
-            if images and img.shape != images[0].shape:
+            raw = raw or img.shape
+            if img.shape != raw:
                 raise CaptureError(f"{seq.image_paths[k]}: {img.shape[1]}x{img.shape[0]}, but the first image is "
-                                   f"{images[0].shape[1]}x{images[0].shape[0]} (crops must share one size)")
+                                   f"{raw[1]}x{raw[0]} (crops must share one size)")
             if img.shape[0] % 8 or img.shape[1] % 8:
                 raise CaptureError(f"{seq.image_paths[k]}: image sides must be multiples of 8, got {img.shape}")
+            K = seq.K_crop[k]
+            if config.image_size is not None and config.image_size != img.shape[0]:
+                if img.shape[0] != img.shape[1]:
+                    raise CaptureError(f"{seq.image_paths[k]}: --image-size needs square crops, got {img.shape}")
+                r = config.image_size / img.shape[0]
+                img = cv2.resize(img, (config.image_size,) * 2, interpolation=cv2.INTER_AREA if r < 1 else
+                                 cv2.INTER_LINEAR)
+                K = np.array([[r, 0, (r - 1) / 2], [0, r, (r - 1) / 2], [0, 0, 1.0]]) @ K  # pixel centres
             names.append(seq.image_paths[k].relative_to(obj.path).as_posix())  # <sequence>/color/<file>
             images.append(img)
-            Ks.append(seq.K_crop[k])
+            Ks.append(K)
             Ts.append(seq.T_cam_obj[k])
             seqs.append(s)
     if len(names) < 2:
         raise ReconstructionError(f"{obj.path}: {len(names)} usable reference frame(s) after keeping every "
                                   f"{config.down_ratio}-th; the SfM needs at least 2 (lower --down-ratio)")
     return Capture(obj.path, tuple(names), np.stack(images).astype(np.float32) / 255.0, np.stack(Ks),
-                   np.stack(Ts), np.asarray(seqs, np.int64), obj.box_corners)
+                   np.stack(Ts), np.asarray(seqs, np.int64), obj.box_corners, images[0].shape[0] / raw[0])
 
 
 # ------------------------------------------------------------------------------------------------ stages
@@ -345,7 +363,8 @@ def reconstruct(obj_dir: str | Path, out: str | Path, loftr, config: Reconstruct
                                          tuple(cap.images.shape[1:3]))
     provenance = {"builder": "sfm", "capture": str(cap.path), "weights": weights_id, "config": asdict(config),
                   "frames": list(cap.names)}
-    model = ObjectModel.from_observations(final, desc_c, desc_f, obs_point, obs_image, obs_xy, frames=cap.names,
+    xy_files = (obs_xy - (cap.scale - 1) / 2) / cap.scale  # observations in `color/` pixels
+    model = ObjectModel.from_observations(final, desc_c, desc_f, obs_point, obs_image, xy_files, frames=cap.names,
                                           provenance=provenance)
     model.save(out / "object_model", overwrite=True)
     write_ply(out / "model_refined.ply", final)

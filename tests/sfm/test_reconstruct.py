@@ -70,6 +70,30 @@ def test_reconstruct_writes_a_model_on_the_surface(reconstructed, small_capture)
     assert np.median(d) < 0.006 and np.mean(d < 0.02) > 0.9, (np.median(d), np.mean(d < 0.02))
 
 
+
+def test_resized_crops_give_observations_in_the_crop_pixels(small_capture, tmp_path):
+    """--image-size matches at another side (here 1.5x); the model's observations stay in `color/` pixels:
+    each is its point's reprojection with the crop's own intrin_ba (a missing back-mapping is off by 1.5x)."""
+    from onepose_jax.data.onepose import read_object
+    from onepose_jax.ops.geometry import project_points
+
+    out = tmp_path / "resized"
+    assert main(["reconstruct", str(small_capture), "--out", str(out), "--image-size", "192", "--no-refine",
+                 *ARGS]) == 0
+    model = ObjectModel.load(out / "object_model")
+    assert model.num_points > 10 and model.provenance["config"]["image_size"] == 192
+    seq = read_object(small_capture).sequence(0)
+    names = [f"{seq.path.name}/color/{n}.png" for n in seq.names]
+    point = model.obs_point()
+    for f, frame in enumerate(model.frames):
+        rows = model.obs_frame == f
+        i = names.index(frame)
+        uv = project_points(seq.K_crop[i], seq.T_cam_obj[i], model.points[point[rows]])
+        # 0.1 px: the reprojection carries the reference's 1e-4 m in the denominator (0.03 px here)
+        np.testing.assert_allclose(model.obs_xy[rows], uv, atol=0.1)
+    d = _surface_distance(model.points, small_capture)
+    assert np.median(d) < 0.006 and np.mean(d < 0.02) > 0.9, (np.median(d), np.mean(d < 0.02))
+
 def test_a_rerun_skips_finished_stages_and_gives_the_same_model(reconstructed, small_capture, tmp_path, capsys):
     """A killed run leaves its finished stages: here the last two are removed (as a kill during the depth solve
     leaves it) and the rerun redoes only those, to the same model."""
