@@ -127,3 +127,86 @@ def matcher_2d3d(matcher, model, thr: float | None = None, size: int | None = No
         return pts[valid], pix[valid]
 
     return match
+
+
+def sift_matcher_2d3d(points: Float[np.ndarray, "P 3"], descriptors: Float[np.ndarray, "P 128"],
+                      ratio: float = 0.8, max_features: int = 4000) -> Matcher2D3D:
+    """The keypoint baseline as a `Matcher2D3D`: the query's SIFT features matched to the points' mean SIFT
+    descriptors (`eval.sfm_eval.sift_sfm`) by nearest neighbour under the ratio test (OnePose's 2D-3D
+    matching without its learned attention)."""
+    from onepose_jax.eval.sfm_eval import ratio_matches, sift_features
+
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    descriptors = np.asarray(descriptors, np.float32).reshape(-1, 128)
+    if len(points) != len(descriptors):
+        raise ValueError(f"{len(points)} points but {len(descriptors)} descriptors")
+
+    def match(image: np.ndarray):
+        kps, descs = sift_features(image[None], max_features)
+        m = ratio_matches(descs[0], descriptors, ratio, mutual=False)
+        return points[m[:, 1]], kps[0][m[:, 0]]
+
+    return match
+
+
+def _summed(rows: list[dict]) -> dict[str, float]:
+    n, c = sum(r["matches"] for r in rows), sum(r["correct"] for r in rows)
+    return {"frames": len(rows), "precision": c / n if n else 0.0, "matches_per_frame": n / len(rows),
+            "correct_per_frame": c / len(rows)}
+
+
+def evaluate_objects(captures: Sequence[str | Path], models: Sequence[str | Path], matcher, work: str | Path, *,
+                     size: int = 256, frames: int = 16, px: float = 3.0, thr: float | None = None,
+                     sift: bool = True) -> dict[str, Any]:
+    """2D-3D match quality on held-out rendered objects: for each capture, `frames` frames of its test (last)
+    sequence at `size`, matched by `matcher` (a `nets.matcher.OnePosePlusMatcher`) against its object model
+    (`models[o]`, a saved `sfm.ObjectModel` folder) and, with `sift`, by the SIFT baseline against a SIFT SfM of
+    the same reference sequence (the first; same known poses, same filters) on the same frames. Returns
+    {"per_frame": {method: rows}, "objects": {method: {object: figures}}, "classes": {method: {class: figures}},
+    "sift_points": {object: n}}; work holds the SIFT SfM's COLMAP files."""
+    from onepose_jax.eval.match_quality import texture_classes
+    from onepose_jax.eval.sfm_eval import sift_sfm
+    from onepose_jax.sfm.object_model import ObjectModel
+    from onepose_jax.sfm.reconstruct import ReconstructConfig
+
+    if len(models) != len(captures):
+        raise ValueError(f"{len(models)} object models for {len(captures)} captures: give one per capture")
+    classes = texture_classes(captures)
+    per_frame: dict[str, list] = {"ours": []}
+    if sift:
+        per_frame["sift"] = []
+    sift_points = {}
+    for cap, model_dir in zip(captures, models, strict=True):
+        name = Path(cap).name
+        queries = heldout_queries(cap, frames, size)
+        model = ObjectModel.load(model_dir)
+        methods = {"ours": matcher_2d3d(matcher, model, thr)}
+        if sift:
+            sfm = sift_sfm(cap, Path(work) / name, ReconstructConfig(sequences=(0,), down_ratio=1, image_size=size))
+            sift_points[name] = int(len(sfm["points"]))
+            methods["sift"] = sift_matcher_2d3d(sfm["points"], sfm["descriptors"])
+        for method, match in methods.items():
+            rows = match_quality_2d3d(match, queries, px)["per_frame"]
+            per_frame[method] += [{**r, "object": name, "class": classes[name]} for r in rows]
+    out: dict[str, Any] = {"per_frame": per_frame, "objects": {}, "classes": {}, "sift_points": sift_points}
+    for method, rows in per_frame.items():
+        for key, field in (("objects", "object"), ("classes", "class")):
+            groups: dict[str, list] = {}
+            for r in rows:
+                groups.setdefault(r[field], []).append(r)
+            out[key][method] = {g: _summed(v) for g, v in sorted(groups.items())}
+    return out
+
+
+def table(results: dict[str, Any]) -> str:
+    """Markdown table of `evaluate_objects`' figures: per object, then per texture class, each method a row."""
+    lines = ["| object | method | precision@3px | matches / frame | correct / frame |", "| --- | --- | --- | --- | --- |"]
+    for key in ("objects", "classes"):
+        names = sorted(next(iter(results[key].values())))
+        for name in names:
+            for method, groups in results[key].items():
+                f = groups[name]
+                label = name if key == "objects" else f"**{name}**"
+                lines.append(f"| {label} | {method} | {f['precision']:.3f} | {f['matches_per_frame']:.1f} | "
+                             f"{f['correct_per_frame']:.1f} |")
+    return "\n".join(lines)

@@ -56,3 +56,20 @@ def test_no_matches_give_zero_precision_not_nan():
     q = Query2D3D(np.zeros((64, 64), np.float32), K, _pose(0.0))
     r = match_quality_2d3d(lambda im: (np.zeros((0, 3)), np.zeros((0, 2))), [q])
     assert r["summary"]["precision"] == 0.0 and r["summary"]["matches_per_frame"] == 0.0
+
+
+def test_sift_baseline_finds_the_points_of_its_own_features():
+    """Points made from an image's own SIFT features (back-projected at 0.5 m, their descriptors as the points'):
+    the baseline matches the image back to them, each at its own keypoint (a mix-up of the match indices, of
+    query and point sides, or of x and y shows as wrong matches)."""
+    import cv2
+    from onepose_jax.eval.match_2d3d import sift_matcher_2d3d
+    from onepose_jax.eval.sfm_eval import sift_features
+    from skimage import data
+
+    image = cv2.resize(data.astronaut()[..., 1], (256, 256)).astype(np.float32) / 255.0
+    kps, descs = sift_features(image[None])
+    K2 = np.array([[200.0, 0, 127.5], [0, 200.0, 127.5], [0, 0, 1]])
+    X = np.concatenate([(kps[0] - K2[:2, 2]) / 200.0 * 0.5, np.full((len(kps[0]), 1), 0.5)], 1)
+    r = match_quality_2d3d(sift_matcher_2d3d(X, descs[0]), [Query2D3D(image, K2, np.eye(4))], px=0.5)
+    assert r["summary"]["matches"] > 100 and r["summary"]["precision"] > 0.99, r["summary"]

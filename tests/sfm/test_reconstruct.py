@@ -222,3 +222,28 @@ def test_refine_from_cached_maps_equals_refine_mode(small_capture):
     np.testing.assert_array_equal(np.asarray(got.mkpts0_f), np.asarray(want.mkpts0_f))
     # one image's backbone alone or in a batch of two: float32 round-off only (offsets are in pixels)
     np.testing.assert_allclose(np.asarray(got.mkpts1_f), np.asarray(want.mkpts1_f), rtol=0, atol=1e-3)
+
+
+def test_2d3d_match_quality_of_a_matcher_and_sift_on_the_test_frames(small_capture, reconstructed, tmp_path):
+    """eval.match_2d3d.evaluate_objects on the reconstructed object: an (untrained) matcher against our model
+    and the SIFT baseline against a SIFT SfM of the same reference images, on the same test frames."""
+    from onepose_jax.eval.match_2d3d import evaluate_objects, table
+    from onepose_jax.nets.configs import MATCHER_TINY
+    from onepose_jax.nets.matcher import OnePosePlusMatcher
+
+    from ..nets._load import numpy_init
+
+    net = numpy_init(OnePosePlusMatcher, MATCHER_TINY, 0)
+    res = evaluate_objects([small_capture], [reconstructed / "object_model"], net, tmp_path / "sift", size=128,
+                           frames=2, thr=0.0)
+    name = small_capture.name
+    assert set(res["per_frame"]) == {"ours", "sift"} and res["sift_points"][name] >= 0
+    for method in ("ours", "sift"):
+        rows = res["per_frame"][method]
+        assert [r["object"] for r in rows] == [name, name] and rows[0]["class"] == "textured"
+        f = res["objects"][method][name]
+        assert f == res["classes"][method]["textured"] and f["frames"] == 2
+        assert f["correct_per_frame"] == sum(r["correct"] for r in rows) / 2 <= f["matches_per_frame"]
+    # threshold 0: the untrained matcher returns its mutual nearest neighbours, some of them
+    assert res["objects"]["ours"][name]["matches_per_frame"] > 0
+    assert f"| {name} | ours |" in table(res) and "| **textured** | sift |" in table(res)
