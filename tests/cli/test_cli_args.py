@@ -14,8 +14,8 @@ from onepose_jax.cli import train as train_cli
 from onepose_jax.cli._args import UsageError
 from onepose_jax.cli.main import is_user_error, main
 
-COMMANDS = ("bench", "convert", "demo", "evaluate", "evaluate-sfm", "import-model", "reconstruct", "render", "report",
-            "train")
+COMMANDS = ("bench", "convert", "demo", "evaluate", "evaluate-matcher", "evaluate-sfm", "import-model", "reconstruct",
+            "render", "report", "train")
 
 # ------------------------------------------------------------------------------------ documented flags
 
@@ -45,8 +45,20 @@ def test_reconstruct_flags():
     assert a == reconstruct.ReconstructArgs(capture=Path("CAP"), out=Path("M"), sequences=(0, 1), weights=Path("W"),
                                             down_ratio=2, covis_num=6, every_neighbour=True,
                                             verification="known-poses", no_refine=True, force=True, no_progress=True)
+    assert reconstruct.parse_args("CAP --image-size 256".split()).image_size == 256
     d = reconstruct.parse_args(["CAP"])
     assert d.sequences == (0,) and d.down_ratio == 5 and d.covis_num == 10 and d.verification == "colmap"
+    assert d.image_size is None
+
+
+def test_evaluate_matcher_flags():
+    from onepose_jax.cli import evaluate_matcher
+
+    a = evaluate_matcher.parse_args("A B --models M N --weights W --out O --size 128 --frames 4 --px 2 --thr 0.3 "
+                                    "--no-sift".split())
+    assert a == evaluate_matcher.EvaluateMatcherArgs(captures=(Path("A"), Path("B")), models=(Path("M"), Path("N")),
+                                                     weights=Path("W"), out=Path("O"), size=128, frames=4, px=2.0,
+                                                     thr=0.3, no_sift=True)
 
 
 def test_evaluate_flags():
@@ -169,6 +181,11 @@ def _bad_inputs(tmp: Path) -> list[tuple[list[str], int, str]]:
          "no box3d_corners.txt"),
         (["import-model", str(tmp), "--out", str(tmp / "m")], 1, "not a reference SfM output folder"),
         (["evaluate-sfm", "--crop-size", "60", "--out", str(tmp / "m")], 2, "--crop-size must be"),
+        (["evaluate-matcher", str(tmp), "--models", "A", "B", "--weights", str(tmp)], 2, "names 2 object models for 1"),
+        (["evaluate-matcher", str(tmp), "--models", str(tmp / "none"), "--weights", str(tmp)], 1,
+         "no such object model folder"),
+        (["evaluate-matcher", str(tmp), "--models", str(tmp), "--weights", str(tmp / "none")], 1,
+         "no such checkpoint folder"),
         (["evaluate-sfm", "--objects", "teapot", "--out", str(tmp / "m")], 2, "no bundled object"),
         (["train", "export", "--workdir", str(tmp), "--out", str(tmp / "x")], 1, "not a `onepose train` run"),
     ]

@@ -286,7 +286,7 @@ def test_matcher_loss_falls_on_a_fixed_batch(capture, tmp_path):
 
 
 @pytest.mark.slow
-def test_cli_trains_the_matcher(capture, tmp_path):
+def test_cli_trains_the_matcher(capture, saved_model, tmp_path, capsys):
     from onepose_jax.cli.train import run
 
     work = tmp_path / "m"
@@ -307,3 +307,12 @@ def test_cli_trains_the_matcher(capture, tmp_path):
     assert 0.0 <= v["val/val_precision"] <= 1.0 and v["val/val_matches_per_frame"] >= v["val/val_correct_per_frame"]
     assert v[f"val/val_correct_per_frame/{capture.name}"] == v["val/val_correct_per_frame"]
     assert run(["export", "--workdir", str(work), "--out", str(tmp_path / "best")]) == 0
+    # the exported matcher through `onepose evaluate-matcher` (the held-out figures' command)
+    from onepose_jax.cli.main import main
+
+    out = tmp_path / "eval"
+    assert main(["evaluate-matcher", str(capture), "--models", str(saved_model), "--weights", str(tmp_path / "best"),
+                 "--out", str(out), "--size", str(S), "--frames", "2", "--thr", "0", "--no-sift"]) == 0
+    res = json.loads((out / "match_2d3d.json").read_text())
+    assert res["objects"]["ours"][capture.name]["frames"] == 2 and "sha256:" in res["weights"]
+    assert f"| {capture.name} | ours |" in capsys.readouterr().out
