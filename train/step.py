@@ -60,14 +60,19 @@ def make_train_step(
     accum_steps: int = 1,
     mesh: Mesh | None = None,
     donate: bool = True,
+    unroll: bool | None = None,
 ) -> StepFn:
     """Build `step(params, rest, opt_state, batch, key, step) -> (params, rest, opt_state, metrics)`.
 
     batch: pytree with leaves [accum_steps, B, ...] (micro-batches along axis 0).
     key: typed PRNG key of the run (jax.random.key(seed)); step: int32 scalar update index.
-    With accum_steps > 1 the micro-batches run one after another in a lax.scan (memory of one),
-    BatchStat updates chain through them as in torch's repeated forward passes, and the update
-    uses the mean gradient; grad_norm is the global norm of that mean before clipping.
+    With accum_steps > 1 the micro-batches run one after another in a lax.scan, BatchStat updates
+    chain through them as in torch's repeated forward passes, and the update uses the mean gradient;
+    grad_norm is the global norm of that mean before clipping. unroll: unroll that scan into
+    straight-line code; None = on the CPU backend only. On XLA's CPU backend a convolution network's
+    gradient inside the scan's loop runs about 20x slower than the same code unrolled (the tiny matcher,
+    2 x 2 samples at 256 px: 60 s against 3.1 s per update, docs/training.md); elsewhere the rolled loop
+    keeps one micro-batch's activations in memory at a time.
     params, rest and opt_state are donated (their buffers are reused for the outputs).
     metrics: loss, each term, grad_norm, lr (of this update), all float32 scalars.
     """
@@ -81,6 +86,8 @@ def make_train_step(
         return loss, (terms, new_rest)
 
     grad_fn = jax.value_and_grad(micro, has_aux=True)
+    if unroll is None:
+        unroll = jax.default_backend() == "cpu"
 
     def step_fn(params, rest, opt_state, batch, key, step):
         leading = {jnp.shape(x)[0] for x in jax.tree.leaves(batch)}
@@ -105,7 +112,7 @@ def make_train_step(
                 return (r, jax.tree.map(jnp.add, gsum, g), lsum + loss_i, jax.tree.map(jnp.add, tsum, terms_i)), None
 
             idx = jnp.arange(accum_steps, dtype=jnp.int32)
-            (rest, gsum, lsum, tsum), _ = jax.lax.scan(body, carry0, (batch, idx))
+            (rest, gsum, lsum, tsum), _ = jax.lax.scan(body, carry0, (batch, idx), unroll=bool(unroll))
             inv = 1.0 / accum_steps
             grads = jax.tree.map(lambda g: g * inv, gsum)
             loss = lsum * inv

@@ -109,14 +109,15 @@ def test_adamw_and_clipping_match_torch():
     np.testing.assert_allclose(np.asarray(params["w"]), tp.detach().numpy(), rtol=1e-5, atol=1e-6)
 
 
-def test_accumulation_equals_one_big_batch():
+@pytest.mark.parametrize("unroll", [False, True])  # the rolled scan (accelerators) and unrolled (CPU default)
+def test_accumulation_equals_one_big_batch(unroll):
     rng = np.random.default_rng(0)
     big = make_batch(rng, 8)
     micro = jax.tree.map(lambda a: a.reshape(2, 4, *a.shape[2:]), big)
     outs = []
     for k, batch in ((1, big), (2, micro)):
         graphdef, params, rest, opt, sched = fresh()
-        step = make_train_step(graphdef, mse_loss, opt, sched, accum_steps=k)
+        step = make_train_step(graphdef, mse_loss, opt, sched, accum_steps=k, unroll=unroll)
         state = opt.init(params)
         for s in range(3):
             params, rest, state, metrics = step(params, rest, state, batch, jax.random.key(0), jnp.int32(s))
@@ -130,11 +131,12 @@ def test_accumulation_equals_one_big_batch():
     assert not np.allclose(np.asarray(jax.tree.leaves(first)[0]), np.asarray(jax.tree.leaves(p1)[0]))
 
 
-def test_batchstat_carried_through_micro_batches():
+@pytest.mark.parametrize("unroll", [False, True])
+def test_batchstat_carried_through_micro_batches(unroll):
     rng = np.random.default_rng(2)
     batch = make_batch(rng, 6, accum=2)
     graphdef, params, rest, opt, sched = fresh(bn=True)
-    step = make_train_step(graphdef, mse_loss, opt, sched, accum_steps=2)
+    step = make_train_step(graphdef, mse_loss, opt, sched, accum_steps=2, unroll=unroll)
     _, rest1, _, _ = step(params, rest, opt.init(params), batch, jax.random.key(0), jnp.int32(0))
     # flax BatchNorm: ra <- momentum * ra + (1 - momentum) * batch statistic, once per micro-batch
     mean, var = np.zeros(3), np.ones(3)
