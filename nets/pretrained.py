@@ -61,3 +61,18 @@ def load_loftr(name: str = "loftr_sfm_tiny", *, verify: bool = True) -> tuple[An
         raise TypeError(f"shipped weights {name!r} hold a {type(model).__name__}, not a LoFTR")
     model.eval()
     return model, config
+
+
+def load_matcher(name: str = "matcher_tiny", *, verify: bool = True) -> tuple[Any, Any]:
+    """Our shipped 2D-3D OnePose++ matcher: (`nets.matcher.OnePosePlusMatcher` in eval mode, its `MatcherConfig`).
+
+    The default wherever the 2D-3D matcher runs when no converted official checkpoint is given. Its object
+    models need point features from the shipped `loftr_sfm_tiny` (the backbone it was trained with).
+    """
+    from onepose_jax.nets.matcher import OnePosePlusMatcher
+
+    model, config = load_shipped(name, verify=verify)
+    if not isinstance(model, OnePosePlusMatcher):
+        raise TypeError(f"shipped weights {name!r} hold a {type(model).__name__}, not a OnePose++ matcher")
+    model.eval()
+    return model, config
