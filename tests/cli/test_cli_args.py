@@ -14,8 +14,8 @@ from onepose_jax.cli import train as train_cli
 from onepose_jax.cli._args import UsageError
 from onepose_jax.cli.main import is_user_error, main
 
-COMMANDS = ("bench", "convert", "demo", "evaluate", "evaluate-matcher", "evaluate-sfm", "import-model", "reconstruct",
-            "render", "report", "train")
+COMMANDS = ("bench", "convert", "demo", "estimate", "evaluate", "evaluate-matcher", "evaluate-sfm", "import-model",
+            "reconstruct", "render", "report", "train")
 
 # ------------------------------------------------------------------------------------ documented flags
 
@@ -49,6 +49,18 @@ def test_reconstruct_flags():
     d = reconstruct.parse_args(["CAP"])
     assert d.sequences == (0,) and d.down_ratio == 5 and d.covis_num == 10 and d.verification == "colmap"
     assert d.image_size is None
+
+
+def test_estimate_flags():
+    from onepose_jax.cli import estimate
+
+    a = estimate.parse_args("M S1 S2 --out O --weights W --baseline sift --size 128 --thr 0.2 --pnp-threshold 8 "
+                            "--no-refine".split())
+    assert a == estimate.EstimateArgs(model=Path("M"), sequences=(Path("S1"), Path("S2")), out=Path("O"),
+                                      weights=Path("W"), baseline="sift", size=128, thr=0.2, pnp_threshold=8.0,
+                                      no_refine=True)
+    d = estimate.parse_args(["M", "S"])
+    assert d.weights is None and d.baseline == "none" and d.pnp_threshold == 3.3 and not d.no_refine
 
 
 def test_evaluate_matcher_flags():
@@ -182,6 +194,9 @@ def _bad_inputs(tmp: Path) -> list[tuple[list[str], int, str]]:
         (["import-model", str(tmp), "--out", str(tmp / "m")], 1, "not a reference SfM output folder"),
         (["evaluate-sfm", "--crop-size", "60", "--out", str(tmp / "m")], 2, "--crop-size must be"),
         (["evaluate-matcher", str(tmp), "--models", "A", "B", "--weights", str(tmp)], 2, "names 2 object models for 1"),
+        (["estimate", str(tmp), str(tmp), "--size", "100"], 2, "--size must be a multiple of 8"),
+        (["estimate", str(tmp), str(tmp)], 1, "not a sequence folder of the OnePose layout"),
+        (["estimate", str(tmp), str(tmp), "--weights", str(tmp / "none")], 1, "no such checkpoint folder"),
         (["evaluate-matcher", str(tmp), "--models", str(tmp / "none"), "--weights", str(tmp)], 1,
          "no such object model folder"),
         (["evaluate-matcher", str(tmp), "--models", str(tmp), "--weights", str(tmp / "none")], 1,

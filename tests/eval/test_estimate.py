@@ -1,0 +1,96 @@
+"""Pose estimation (eval.estimate, `onepose estimate`): with exact matches the poses of a rendered test
+sequence come back (so the crops' K, PnP, the refinement, the pose files and the scoring fit together);
+failures are recorded; the command writes and scores poses with a matcher checkpoint and the SIFT baseline."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+from onepose_jax.eval.estimate import EstimateConfig, estimate_sequence, frame_results, write_estimates
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    from onepose_jax.data.synth import PRESETS, load_bundled, render_capture
+
+    spec = next(o.spec for o in load_bundled().objects if o.spec.name == "cereal")
+    cfg = dataclasses.replace(PRESETS["tiny"], frames=6, test_frames=3, crop_size=128, full_size=(160, 128))
+    out = tmp_path_factory.mktemp("est") / "0002-cereal-textured"
+    render_capture(spec, out, seed=2, config=cfg)
+    return out
+
+
+def _exact_matcher(seq_dir, size, noise=0.0):
+    """A Matcher2D3D that knows the true poses: surface points projected into each query crop in turn."""
+    import trimesh
+    from onepose_jax.data.onepose import read_sequence
+    from onepose_jax.eval.metrics import sample_surface
+    from onepose_jax.ops.geometry import project_points
+
+    seq = read_sequence(seq_dir)
+    X = sample_surface(trimesh.load(seq_dir.parent / "model.ply", force="mesh"), 200, seed=0)
+    rng = np.random.default_rng(0)
+    calls = []
+
+    def match(image):
+        i = len(calls)
+        calls.append(i)
+        r = size / 128  # the crops are 128 px
+        K = np.array([[r, 0, (r - 1) / 2], [0, r, (r - 1) / 2], [0, 0, 1]]) @ seq.K_crop[i]
+        return X, project_points(K, seq.T_cam_obj[i], X) + rng.normal(scale=noise, size=(len(X), 2))
+
+    return match
+
+
+@pytest.mark.parametrize("refine", [False, True])
+def test_exact_matches_give_the_true_poses(capture, tmp_path, refine):
+    seq = sorted(p for p in capture.iterdir() if p.is_dir())[-1]  # the test sequence
+    cfg = EstimateConfig(size=192, refine=refine)
+    records = estimate_sequence(_exact_matcher(seq, 192, noise=0.3), seq, cfg)
+    assert len(records) == 3 and all(r["status"] == "ok" for r in records)
+    assert all(r["inliers"] > 0.9 * r["matches"] for r in records) and ("refine" in records[0]["seconds"]) == refine
+    frames = frame_results(records, seq)
+    for fr in frames:
+        assert fr.errors["R_err_deg"] < 0.3 and fr.errors["t_err_cm"] < 0.3, fr.errors
+        assert fr.errors["add_m"] < 0.02 * fr.diameter_m and fr.errors["proj2d_px"] < 1.0
+    folder = write_estimates(tmp_path, seq.name, records)
+    for r in records:
+        T = np.loadtxt(folder / "poses" / f"{r['frame']}.txt")
+        np.testing.assert_allclose(T, r["T_cam_obj"], rtol=1e-9, atol=1e-9)
+    assert json.loads((folder / "estimates.json").read_text()) == records
+
+
+def test_too_few_matches_are_recorded_failures(capture):
+    seq = sorted(p for p in capture.iterdir() if p.is_dir())[-1]
+    records = estimate_sequence(lambda image: (np.zeros((3, 3)), np.zeros((3, 2))), seq, EstimateConfig(size=128))
+    assert [r["status"] for r in records] == ["too-few-matches"] * 3 and all(r["T_cam_obj"] is None for r in records)
+    frames = frame_results(records, seq)
+    assert all(fr.failed and fr.failure == "too-few-matches" for fr in frames)
+
+
+@pytest.mark.slow
+def test_the_command_estimates_and_scores_with_a_checkpoint_and_sift(capture, tmp_path, capsys):
+    from flax import nnx
+    from onepose_jax.cli.main import main
+    from onepose_jax.nets.checkpoint import save_model
+    from onepose_jax.nets.configs import MATCHER_TINY
+    from onepose_jax.nets.matcher import OnePosePlusMatcher
+
+    model_out = tmp_path / "model"
+    assert main(["reconstruct", str(capture), "--out", str(model_out), "--down-ratio", "1", "--covis-num", "3",
+                 "--every-neighbour", "--no-refine", "--no-progress"]) == 0
+    weights = tmp_path / "matcher"
+    save_model(weights, OnePosePlusMatcher(MATCHER_TINY, rngs=nnx.Rngs(0)), MATCHER_TINY)
+    seq = sorted(p for p in capture.iterdir() if p.is_dir())[-1]
+    out = tmp_path / "est"
+    assert main(["estimate", str(model_out), str(seq), "--out", str(out), "--weights", str(weights), "--size", "128",
+                 "--thr", "0", "--baseline", "sift"]) == 0
+    text = capsys.readouterr().out
+    for method in ("ours", "sift"):
+        assert f"{method}: " in text and (out / method / "results.json").is_file()
+        assert (out / method / "summary.txt").read_text().count(capture.name) == 1
+        recs = json.loads((out / method / seq.name / "estimates.json").read_text())
+        assert len(recs) == 3 and {r["status"] for r in recs} <= {"ok", "too-few-matches", "no-solution"}
+        solved = [r for r in recs if r["T_cam_obj"] is not None]
+        assert len(list((out / method / seq.name / "poses").iterdir())) == len(solved)
