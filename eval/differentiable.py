@@ -40,10 +40,10 @@ def pose_loss(T: Float[Array, "4 4"], T_gt: Float[Array, "4 4"], metres_per_unit
 def matcher_pose_loss(matcher, image: Float[Array, "1 H W 1"], points3d: Float[Array, "1 N 3"],
                       desc3d_fine: Float[Array, "1 N Cf"], i_ids: Int[Array, "1 K"], j_ids: Int[Array, "1 K"],
                       valid: Bool[Array, "1 K"], K: Float[Array, "3 3"], T0: Float[Array, "4 4"],
-                      T_gt: Float[Array, "4 4"], config: RefineConfig = RefineConfig()) -> Array:
+                      T_gt: Float[Array, "4 4"], config: RefineConfig | None = None) -> Array:
     """`pose_loss` of the pose refined (from T0) on the matcher's fine keypoints at the fixed matches of one
     query; differentiable in the matcher's parameters (and in points3d, K)."""
     kp = fine_keypoints(matcher, image, desc3d_fine, i_ids, j_ids)[0]
     X = points3d[0][i_ids[0]]
-    T, _ = refine_pose(T0, X, kp, K, valid[0], config)
+    T, _ = refine_pose(T0, X, kp, K, valid[0], RefineConfig() if config is None else config)
     return pose_loss(T, T_gt)
