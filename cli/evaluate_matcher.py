@@ -1,7 +1,7 @@
 """`onepose evaluate-matcher`: 2D-3D match quality of a OnePose++ matcher on held-out rendered objects, beside the
 SIFT 2D-3D baseline on the same frames (docs/training.md).
 
-    onepose evaluate-matcher CAPTURE ... --models MODEL ... --weights W --out DIR [--size 256] [--frames 16]
+    onepose evaluate-matcher CAPTURE ... --models MODEL ... --out DIR [--weights W] [--size 256] [--frames 16]
 """
 
 from __future__ import annotations
@@ -26,8 +26,8 @@ class EvaluateMatcherArgs:
     """rendered object folders (their last sequence gives the test frames)"""
     models: tuple[Path, ...]
     """object model folders (`onepose reconstruct`'s <out>/object_model), one per capture, same order"""
-    weights: Path
-    """matcher checkpoint folder (`onepose train export`, `onepose convert`)"""
+    weights: Path | None = None
+    """matcher checkpoint folder (`onepose train export`, `onepose convert`; None: the shipped matcher_tiny)"""
     out: Path = Path("out/evaluate_matcher")
     """output folder (match_2d3d.json, SIFT COLMAP files)"""
     size: int = 256
@@ -62,12 +62,19 @@ def run(argv: list[str]) -> int:
     from onepose_jax.nets.matcher import OnePosePlusMatcher
     from onepose_jax.ops.files import atomic_write_text
 
-    matcher, _ = load_model(args.weights)
-    if not isinstance(matcher, OnePosePlusMatcher):
-        raise ValueError(f"--weights {args.weights} holds a {type(matcher).__name__}, not a OnePose++ matcher")
+    if args.weights is None:
+        from onepose_jax.nets.pretrained import load_matcher, weights_path
+
+        matcher, _ = load_matcher()
+        folder = weights_path("matcher_tiny")
+    else:
+        matcher, _ = load_model(args.weights)
+        folder = args.weights
+        if not isinstance(matcher, OnePosePlusMatcher):
+            raise ValueError(f"--weights {args.weights} holds a {type(matcher).__name__}, not a OnePose++ matcher")
     res = evaluate_objects(args.captures, args.models, matcher, args.out / "sift", size=args.size,
                            frames=args.frames, px=args.px, thr=args.thr, sift=not args.no_sift)
-    res["weights"] = f"{args.weights.name}@sha256:{checkpoint_sha256(args.weights)}"
+    res["weights"] = f"{folder.name}@sha256:{checkpoint_sha256(folder)}"
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out / "match_2d3d.json", json.dumps(res, indent=1, default=float) + "\n")
     print(table(res))

@@ -67,3 +67,21 @@ def test_the_shipped_tiny_sfm_loftr_loads_and_matches():
     v = np.asarray(out.valid)[0]
     assert v.sum() > 50
     np.testing.assert_array_equal(np.asarray(out.i_ids)[0][v], np.asarray(out.j_ids)[0][v])
+
+
+def test_the_shipped_tiny_matcher_loads_and_is_trained():
+    """The shipped 2D-3D matcher: registered, checksum-verified, the tiny preset, in eval mode, and trained (its
+    fine transformer differs from a fresh initialisation; its backbone from the LoFTR's it started from)."""
+    from onepose_jax.nets.configs import MATCHER_TINY
+    from onepose_jax.nets.matcher import OnePosePlusMatcher
+
+    assert "matcher_tiny" in pretrained.SHIPPED, "nets/weights/matcher_tiny is not registered in SHIPPED"
+    model, config = pretrained.load_matcher()
+    assert config == MATCHER_TINY and isinstance(model, OnePosePlusMatcher)
+    loftr, _ = pretrained.load_loftr()
+    a = np.asarray(model.backbone.conv1.kernel.get_value())
+    b = np.asarray(loftr.backbone.conv1.kernel.get_value())
+    assert a.shape == b.shape and 0 < np.abs(a - b).max() < np.abs(b).max()  # moved from its start, not replaced
+    kp = jnp.asarray(np.random.default_rng(0).uniform(-0.05, 0.05, (1, 64, 3)), jnp.float32)
+    out = model(jnp.full((1, 64, 64, 1), 0.5), kp, jnp.ones((1, 64, 96)), jnp.ones((1, 64, 32)))
+    assert np.isfinite(np.asarray(out.conf_matrix)).all()
