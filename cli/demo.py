@@ -1,41 +1,54 @@
-"""`onepose demo`: the main job on the bundled default set, end to end on the CPU.
+"""`onepose demo`: the main job, one-shot object pose estimation end to end on the CPU.
 
-Renders one bundled validation object (never seen in training) with exact ground truth, matches held-out view
-pairs 10-40 degrees apart with our shipped LoFTR weights and with OpenCV SIFT in the same run, and writes a
-picture of the matches (green = reprojection error under 3 px from the ground-truth depth, red = wrong) plus
-the figures as JSON. It is `onepose evaluate`'s pipeline (`eval.match_eval`) on one object with fewer pairs
-and rendered pairs only. Later stages (SfM, 2D-3D pose estimation) extend this command.
+Renders one bundled validation object (never seen in training: its mesh, textures and backdrops are held out)
+with exact ground truth: a reference sequence and a test sequence in another scene under other lighting. Then,
+as a user with a phone capture of an object would:
+
+1. `onepose reconstruct`'s keypoint-free SfM of the reference sequence with the shipped LoFTR (known poses)
+   -> an object model (`sfm.reconstruct`);
+2. `onepose estimate` of the test sequence against it with the shipped 2D-3D matcher, PnP-RANSAC and the
+   pose refinement, beside the SIFT baseline (a SIFT SfM of the same reference images, 2D-3D ratio matching,
+   the same PnP) in the same run (`eval.estimate.estimate_methods`);
+3. the table of both (cm-degree, ADD, Proj2D, ms per frame), the box pictures and the success-rate curves.
+
+The same stages run on any capture in the OnePose layout with `onepose reconstruct` and `onepose estimate`.
 """
 
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 from onepose_jax.cli._args import UsageError, check_weights, parse
 
 COMMAND = "demo"
-HELP = "render a bundled object, match view pairs with the shipped LoFTR and SIFT, write pictures + figures"
+HELP = "render a held-out object, reconstruct it, estimate its poses in a test sequence (ours and SIFT)"
 
 
 @dataclass(frozen=True)
 class DemoArgs:
-    """Render a bundled validation object, match held-out view pairs with the shipped LoFTR and with SIFT,
-    write <out>/matches_loftr.png, <out>/matches_sift.png and <out>/summary.json."""
+    """Render a bundled validation object, reconstruct it from its reference sequence, estimate its pose in
+    every frame of its test sequence with the shipped matcher and with SIFT; print the table and write
+    <out>/summary.json, <out>/estimate/<method>/pictures/*.png and <out>/estimate/cm_degree_curve.png."""
 
     out: Path = Path("out/demo")
-    """output folder"""
+    """output folder (capture/, model/, estimate/, summary.json)"""
     object: str = "book"
     """bundled validation object to render (others: domino, stone, whitemug, vase)"""
-    pairs: int = 8
-    """number of held-out view pairs"""
     size: int = 256
-    """square image side for matching, a positive multiple of 8"""
+    """side the reference and query crops are matched at, a multiple of 8 and >= 64"""
+    preset: Literal["bundled", "small", "tiny"] = "bundled"
+    """render preset: the bundled set's own (16 reference views, 16 test frames, 512 px crops), 'small'
+    (12 views, 4 test frames) or 'tiny' (also 64 px crops: a smoke test)"""
     weights: Path | None = None
-    """LoFTR checkpoint folder (`onepose convert`, `onepose train export`; None: the shipped loftr_sfm_tiny)"""
-    seed: int = 0
-    """pair-set seed"""
+    """2D-3D matcher checkpoint folder (None: the shipped matcher_tiny)"""
+    loftr_weights: Path | None = None
+    """LoFTR checkpoint folder for the SfM (None: the shipped loftr_sfm_tiny)"""
+    no_sift: bool = False
+    """skip the SIFT baseline"""
 
 
 def parse_args(argv: list[str]) -> DemoArgs:
@@ -56,28 +69,54 @@ def _pick_object(name: str):
 
 def run(argv: list[str]) -> int:
     args = parse_args(argv)
-    if args.size % 8 or args.size <= 0:
-        raise UsageError(f"--size must be a positive multiple of 8, got {args.size}")
-    if args.pairs < 1:
-        raise UsageError(f"--pairs must be >= 1, got {args.pairs}")
+    if args.size % 8 or args.size < 64:
+        raise UsageError(f"--size must be a multiple of 8 and >= 64, got {args.size}")
     check_weights(args.weights)
+    check_weights(args.loftr_weights)
     bundled, obj = _pick_object(args.object)
-    from onepose_jax.eval import match_eval as me
+    if args.preset != "bundled":
+        import dataclasses
 
-    model, config = me.load_loftr_model(args.weights)  # before rendering: a bad checkpoint fails fast
+        bundled = dataclasses.replace(bundled, preset=args.preset)
+    from onepose_jax.cli.estimate import load_matcher_weights
+    from onepose_jax.data.onepose import read_object
+    from onepose_jax.eval.estimate import EstimateConfig, estimate_methods, sift_baseline
+    from onepose_jax.eval.match_2d3d import matcher_2d3d
+    from onepose_jax.eval.match_eval import load_loftr_model, render_objects
+    from onepose_jax.eval.report import methods_table
+    from onepose_jax.ops.files import atomic_write_text
+    from onepose_jax.sfm.reconstruct import ReconstructConfig, reconstruct
+
+    t_start = time.perf_counter()
+    loftr, _ = load_loftr_model(args.loftr_weights)  # before rendering: a bad checkpoint fails fast
+    net = load_matcher_weights(args.weights)
     out = args.out
-    out.mkdir(parents=True, exist_ok=True)
-    [(obj_dir, t_render)] = me.render_objects(bundled, [obj], out / "capture", reuse=False)
-    matchers = me.make_matchers(model)
-    sets = me.pair_sets([obj_dir], rendered=args.pairs, homography=0, stereo=False, seed=args.seed, size=args.size)
-    result = me.run_match_eval([obj_dir], matchers, sets, pictures=lambda m, _obj: out / f"matches_{m}.png")
-
-    figures = {name: per_set["rendered"] for name, per_set in result.report["results"].items()}
-    summary = {"object": obj.dir_name, "split": obj.split, "pairs": args.pairs, "size": args.size,
-               "loftr_config": type(config).__name__, "render_seconds": t_render, "figures": figures}
-    tmp = out / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=1, default=float))
-    tmp.replace(out / "summary.json")
-    print(f"\n{result.summary('rendered')}")
-    print(f"\nwrote {', '.join(str(p) for p in result.pictures)} and {out / 'summary.json'}")
+    [(obj_dir, t_render)] = render_objects(bundled, [obj], out / "capture", reuse=False)
+    seqs = read_object(obj_dir).sequence_dirs
+    t0 = time.perf_counter()
+    model, report = reconstruct(obj_dir, out / "model", loftr, ReconstructConfig(sequences=(0,), down_ratio=1, image_size=args.size),
+                                force=True)
+    t_sfm = time.perf_counter() - t0
+    print(f"reconstructed {obj_dir.name} from {report['frames']} reference views: {model.num_points} points "
+          f"in {t_sfm:.1f} s")
+    methods = {"ours": matcher_2d3d(net, model)}
+    if not args.no_sift:
+        methods["sift"] = sift_baseline(model, out / "estimate" / "sift_sfm", args.size)
+    t0 = time.perf_counter()
+    summaries = estimate_methods(methods, [seqs[-1]], out / "estimate", EstimateConfig(size=args.size))
+    t_estimate = time.perf_counter() - t0
+    figures = {m: {"rates": s.mean_over_objects, "frames": sum(s.frames_per_object.values()),
+                   "failed": sum(s.failed_per_object.values()),
+                   "ms_per_frame": 1000 * sum(s.mean_time_s.values()) / len(s.mean_time_s)}
+               for m, s in summaries.items()}
+    summary = {"object": obj.dir_name, "split": obj.split, "preset": bundled.preset, "size": args.size,
+               "reference_sequence": seqs[0].name, "test_sequence": seqs[-1].name, "points": model.num_points,
+               "seconds": {"render": t_render, "reconstruct": t_sfm, "estimate": t_estimate,
+                           "total": time.perf_counter() - t_start},
+               "figures": figures}
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=1) + "\n")
+    print(f"\n{obj.dir_name}, test sequence {seqs[-1].name} ({figures['ours']['frames']} frames):\n")
+    print(methods_table(summaries))
+    print(f"\nwrote {out / 'summary.json'}, the box pictures in {out / 'estimate'}/<method>/pictures/ and "
+          f"{out / 'estimate' / 'cm_degree_curve.png'} ({summary['seconds']['total']:.0f} s in all)")
     return 0

@@ -1,7 +1,7 @@
 """`onepose estimate`: 6-DoF object poses of query sequences from an object model (SPEC 4, docs/pose.md).
 
     onepose estimate MODEL SEQUENCE ... --out DIR [--weights W] [--size 256] [--pnp-threshold 3.3] [--no-refine]
-                     [--baseline sift]
+                     [--baseline sift] [--crop gt-box|detect] [--batch 4] [--no-pictures]
 """
 
 from __future__ import annotations
@@ -41,6 +41,16 @@ class EstimateArgs:
     """PnP-RANSAC reprojection threshold in pixels of the query crop (the reference's 3.3 / 8 / 5)"""
     no_refine: bool = False
     """keep PnP's pose (no refinement on its inliers)"""
+    crop: Literal["gt-box", "detect"] = "gt-box"
+    """gt-box: the `color/` crops of the true pose (the reference's protocol); detect: the full frames of
+    `color_full/` with `intrin/`, the object found by matching reference views with LoFTR, then tracked by the
+    previous pose (no true pose needed)"""
+    loftr_weights: Path | None = None
+    """LoFTR checkpoint of the detector (--crop detect; None: the shipped loftr_sfm_tiny)"""
+    batch: int = 4
+    """query frames per call of the matcher (padded to a power of two; the poses do not depend on it)"""
+    no_pictures: bool = False
+    """skip the box pictures and the success-rate curves"""
 
 
 def parse_args(argv: list[str]) -> EstimateArgs:
@@ -53,59 +63,55 @@ def run(argv: list[str]) -> int:
         raise UsageError("name at least one query sequence folder")
     if args.size % 8 or args.size < 64:
         raise UsageError(f"--size must be a multiple of 8 and >= 64, got {args.size}")
+    if args.batch < 1:
+        raise UsageError(f"--batch must be >= 1, got {args.batch}")
     check_weights(args.weights)
     model_dir = args.model / "object_model" if (args.model / "object_model").is_dir() else args.model
+    check_weights(args.loftr_weights)
     for s in args.sequences:
-        if not (s / "color").is_dir():
+        if args.crop == "gt-box" and not (s / "color").is_dir():
             raise FileNotFoundError(f"{s}: not a sequence folder of the OnePose layout (no color/)")
-    from onepose_jax.eval.estimate import EstimateConfig, estimate_sequence, frame_results, write_estimates
+        if args.crop == "detect" and not (s / "color_full").is_dir():
+            raise FileNotFoundError(f"{s}: --crop detect needs the full frames (no color_full/)")
+    from onepose_jax.eval.estimate import EstimateConfig, estimate_methods, sift_baseline
     from onepose_jax.eval.match_2d3d import matcher_2d3d
-    from onepose_jax.eval.report import format_table, write_report
+    from onepose_jax.eval.report import format_table
     from onepose_jax.ops.pnp import PnPConfig
     from onepose_jax.sfm.object_model import ObjectModel
 
     model = ObjectModel.load(model_dir)
-    config = EstimateConfig(size=args.size, pnp=PnPConfig(threshold_px=args.pnp_threshold), refine=not args.no_refine)
-    if args.weights is None:
-        from onepose_jax.nets.pretrained import load_matcher
-
-        net, _ = load_matcher()
-    else:
-        from onepose_jax.nets.checkpoint import load_model
-        from onepose_jax.nets.matcher import OnePosePlusMatcher
-
-        net, _ = load_model(args.weights)
-        if not isinstance(net, OnePosePlusMatcher):
-            raise ValueError(f"--weights {args.weights} holds a {type(net).__name__}, not a OnePose++ matcher")
-    methods = {"ours": matcher_2d3d(net, model, args.thr)}
+    config = EstimateConfig(size=args.size, batch=args.batch, crop=args.crop, pnp=PnPConfig(threshold_px=args.pnp_threshold),
+                            refine=not args.no_refine)
+    net = load_matcher_weights(args.weights)
+    methods = {"ours": matcher_2d3d(net, model, args.thr, max_batch=args.batch)}
     if args.baseline == "sift":
-        methods["sift"] = _sift_baseline(model, args.out / "sift_sfm", args.size)
-    for method, match in methods.items():
-        frames = []
-        for s in args.sequences:
-            records = estimate_sequence(match, s, config)
-            out = args.out / method if len(methods) > 1 else args.out
-            write_estimates(out, s.name, records)
-            frames += frame_results(records, s)
-        summary = write_report(args.out / method if len(methods) > 1 else args.out, frames)
-        solved = sum(fr.T_est is not None for fr in frames)
-        print(f"{method}: {solved} of {len(frames)} frames solved")
-        print(format_table(summary))
+        methods["sift"] = sift_baseline(model, args.out / "sift_sfm", args.size)
+    detector = None
+    if args.crop == "detect":
+        from onepose_jax.eval.detect import DetectConfig, Detector, reference_views
+        from onepose_jax.eval.match_eval import load_loftr_model
+
+        loftr, _ = load_loftr_model(args.loftr_weights)
+        detector = Detector(loftr, reference_views(model, DetectConfig().references))
+    summaries = estimate_methods(methods, list(args.sequences), args.out, config, pictures=not args.no_pictures,
+                                 detector=detector)
+    for method, summary in summaries.items():
+        print(f"{method}:\n{format_table(summary)}")
     print(f"wrote {args.out}")
     return 0
 
 
-def _sift_baseline(model, work: Path, size: int):
-    """The SIFT 2D-3D matcher on a SIFT SfM of the reference images the model was built from."""
-    from onepose_jax.eval.match_2d3d import sift_matcher_2d3d
-    from onepose_jax.eval.sfm_eval import sift_sfm
-    from onepose_jax.sfm.reconstruct import ReconstructConfig
+def load_matcher_weights(weights: Path | None):
+    """The 2D-3D matcher of a checkpoint folder, or the shipped matcher_tiny when `weights` is None."""
+    if weights is None:
+        from onepose_jax.nets.pretrained import load_matcher
 
-    prov = model.provenance
-    if prov.get("builder") != "sfm" or "capture" not in prov:
-        raise ValueError("--baseline sift needs an object model written by `onepose reconstruct` (its provenance "
-                         "names the capture and the reference images)")
-    cfg = prov.get("config", {})
-    sfm = sift_sfm(prov["capture"], work, ReconstructConfig(sequences=tuple(cfg.get("sequences", (0,))),
-                                                           down_ratio=int(cfg.get("down_ratio", 1)), image_size=size))
-    return sift_matcher_2d3d(sfm["points"], sfm["descriptors"])
+        return load_matcher()[0]
+    from onepose_jax.nets.checkpoint import load_model
+    from onepose_jax.nets.matcher import OnePosePlusMatcher
+
+    net, _ = load_model(weights)
+    if not isinstance(net, OnePosePlusMatcher):
+        raise ValueError(f"--weights {weights} holds a {type(net).__name__}, not a OnePose++ matcher")
+    net.eval()
+    return net

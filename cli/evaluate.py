@@ -1,7 +1,7 @@
 """`onepose evaluate`: match quality of a LoFTR checkpoint against SIFT on held-out pairs with exact geometry.
 
 Runs the eval/match_quality protocol (docs/match_quality.md) in one process, every matcher on the same pairs
-(`eval.match_eval`, the pipeline `onepose demo` shares): rendered view pairs of held-out objects (10-40
+(`eval.match_eval`): rendered view pairs of held-out objects (10-40
 degrees apart, object-centric crops), homography warps of held-out photographs, and the Middlebury stereo
 pair. Rendered pairs are also broken down per object and per texture class (textured / low-texture). Without
 `--captures` the bundled validation objects (never seen in training) are rendered first into

@@ -328,6 +328,29 @@ def read_sequence(
                      K_full, full_paths, reproj, extra_paths)
 
 
+def read_full_frames(seq_dir: str | Path) -> tuple[tuple[str, ...], tuple[Path, ...], np.ndarray]:
+    """(frame names, `color_full/` image paths, full-image K [n, 3, 3]) of a sequence: what a capture without
+    poses or crops holds (the reference's demo input). K comes from `intrin/<frame>.txt` or, without that
+    folder, from `intrinsics.txt`; raises CaptureError naming what is missing."""
+    seq = Path(seq_dir)
+    d = seq / COLOR_FULL
+    images = _stems(d, IMAGE_EXTS) if d.is_dir() else {}
+    if not images:
+        raise CaptureError(f"{d}: no full frames (missing or empty folder)")
+    names = natural_sorted(images)
+    if (seq / INTRIN_FULL).is_dir():
+        found = _stems(seq / INTRIN_FULL, (".txt",))
+        _check_same_frames(names, seq / INTRIN_FULL, found, exact=False)
+        K = np.stack([check_intrinsics(_load_matrix(found[n], (3, 3), "intrinsics"), found[n]) for n in names])
+    elif (seq / INTRINSICS_TXT).is_file():
+        K = np.broadcast_to(read_intrinsics_txt(seq / INTRINSICS_TXT), (len(names), 3, 3)).copy()
+    else:
+        raise CaptureError(f"{seq}: no full-frame intrinsics ({INTRIN_FULL}/ or {INTRINSICS_TXT})")
+    for n in names:
+        check_image_file(images[n], False)
+    return tuple(names), tuple(images[n] for n in names), K
+
+
 def read_extra(path: str | Path) -> np.ndarray:
     """Array of one extra per-frame file: PNG read unchanged (uint8/uint16), or .npy."""
     path = Path(path)

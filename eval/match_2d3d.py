@@ -108,25 +108,76 @@ def _matcher_forward():
     return nnx.jit(forward, static_argnames="thr")
 
 
-def matcher_2d3d(matcher, model, thr: float | None = None, size: int | None = None) -> Matcher2D3D:
-    """A `nets.matcher.OnePosePlusMatcher` (eval mode) and an `sfm.ObjectModel` as a `Matcher2D3D`: the
-    model's points padded once (to `size`, default `nets.points.point_bucket`), one query per call; thr: the
-    coarse threshold (None = the network config's)."""
-    import jax.numpy as jnp
-    from onepose_jax.nets.points import pad_points
+def batch_bucket(n: int, max_batch: int) -> int:
+    """Smallest power of two >= n, capped at max_batch (a few compiled batch shapes for any sequence length)."""
+    if n < 1 or max_batch < 1:
+        raise ValueError(f"need n >= 1 and max_batch >= 1, got n={n}, max_batch={max_batch}")
+    b = 1
+    while b < n and b < max_batch:
+        b *= 2
+    return min(b, max_batch)
 
-    pad = pad_points(model.points, model.desc_coarse, model.desc_fine, size)
-    args = [jnp.asarray(x)[None] for x in pad]
-    forward = _matcher_forward()
 
-    def match(image: np.ndarray):
-        if image.ndim != 2 or image.shape[0] % 8 or image.shape[1] % 8:
-            raise ValueError(f"the matcher needs a grayscale image with sides multiple of 8, got {image.shape}")
-        x = jnp.asarray(image, jnp.float32)[None, :, :, None]
-        pts, pix, valid = (np.asarray(a)[0] for a in forward(matcher, x, *args, thr=thr))
-        return pts[valid], pix[valid]
+class NetMatcher2D3D:
+    """A `nets.matcher.OnePosePlusMatcher` (eval mode) and an `sfm.ObjectModel` as a `Matcher2D3D`.
 
-    return match
+    The model's points are padded once (to `size`, default `nets.points.point_bucket`). `match(image)` runs one
+    query; `match.batch(images)` runs up to `max_batch` queries per call through the same jitted forward, the
+    batch padded to a power of two (`batch_bucket`) by repeating the last image, so a sequence of any length
+    compiles at most log2(max_batch) + 1 programs. Each query's matches are those it gets alone (the network
+    treats batch rows independently; tests/eval/test_estimate.py checks batched against single). thr: the
+    coarse threshold (None = the network config's).
+    """
+
+    def __init__(self, matcher, model, thr: float | None = None, size: int | None = None, max_batch: int = 4):
+        import jax.numpy as jnp
+        from onepose_jax.nets.points import pad_points
+
+        if max_batch < 1:
+            raise ValueError(f"max_batch must be >= 1, got {max_batch}")
+        self.matcher, self.thr, self.max_batch = matcher, thr, int(max_batch)
+        self._points = [jnp.asarray(x)[None] for x in pad_points(model.points, model.desc_coarse,
+                                                                   model.desc_fine, size)]
+
+    def _run(self, images: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        import jax.numpy as jnp
+
+        b = images.shape[0]
+        args = [jnp.broadcast_to(x, (b,) + x.shape[1:]) for x in self._points]
+        x = jnp.asarray(images, jnp.float32)[..., None]
+        pts, pix, valid = (np.asarray(a) for a in _matcher_forward()(self.matcher, x, *args, thr=self.thr))
+        return [(pts[i][valid[i]], pix[i][valid[i]]) for i in range(b)]
+
+    @staticmethod
+    def _check(images: np.ndarray) -> None:
+        if images.ndim != 3 or images.shape[1] % 8 or images.shape[2] % 8:
+            raise ValueError(f"the matcher needs grayscale images [B, H, W] with sides multiple of 8, "
+                             f"got {images.shape}")
+
+    def __call__(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        image = np.asarray(image)
+        if image.ndim != 2:
+            raise ValueError(f"the matcher needs one grayscale image [H, W], got {image.shape}")
+        self._check(image[None])
+        return self._run(image[None])[0]
+
+    def batch(self, images: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Matches of each of `images` [B, H, W] (any B >= 1), in `max_batch`-sized padded calls."""
+        images = np.asarray(images)
+        self._check(images)
+        out: list[tuple[np.ndarray, np.ndarray]] = []
+        for start in range(0, len(images), self.max_batch):
+            chunk = images[start:start + self.max_batch]
+            b = batch_bucket(len(chunk), self.max_batch)
+            padded = np.concatenate([chunk, np.repeat(chunk[-1:], b - len(chunk), axis=0)])
+            out += self._run(padded)[:len(chunk)]
+        return out
+
+
+def matcher_2d3d(matcher, model, thr: float | None = None, size: int | None = None,
+                 max_batch: int = 4) -> NetMatcher2D3D:
+    """`NetMatcher2D3D(matcher, model, thr, size, max_batch)`: the OnePose++ matcher as a `Matcher2D3D`."""
+    return NetMatcher2D3D(matcher, model, thr, size, max_batch)
 
 
 def sift_matcher_2d3d(points: Float[np.ndarray, "P 3"], descriptors: Float[np.ndarray, "P 128"],

@@ -1,11 +1,11 @@
-"""LoFTR against SIFT on held-out pairs: the one pipeline behind `onepose evaluate` and `onepose demo`.
+"""LoFTR against SIFT on held-out pairs: the pipeline behind `onepose evaluate`.
 
 `load_loftr_model` (a checkpoint folder or the shipped weights) -> `make_matchers` (one LoFTR per coarse
 threshold, SIFT) -> `pair_sets` (rendered pairs of held-out captures, homographies of held-out photographs,
 the Middlebury stereo pair) -> `run_match_eval`: every matcher on the same pairs
 (`match_quality.evaluate_matchers`), rendered pairs broken down per object and texture class, the first
-rendered pair of each object drawn, and the tables both commands print. `onepose demo` is this pipeline on
-one bundled validation object with fewer pairs; `onepose evaluate` on all of them (docs/match_quality.md).
+rendered pair of each object drawn, and the tables (docs/match_quality.md). `render_objects` and
+`load_loftr_model` also serve `onepose demo` and `onepose estimate`.
 """
 
 from __future__ import annotations
@@ -118,7 +118,7 @@ class MatchEval:
         return results_table(self.report)
 
     def summary(self, set_name: str = "rendered") -> str:
-        """One line per matcher on one pair set: `onepose demo`'s table."""
+        """One line per matcher on one pair set."""
         return summary_table(self.report, set_name)
 
 

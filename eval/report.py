@@ -297,6 +297,25 @@ def format_table(summary: Summary) -> str:
     return "\n".join(lines)
 
 
+def methods_table(summaries: dict[str, Summary]) -> str:
+    """Fixed-width text table of several methods on the same frames: one row per method with its mean over
+    objects of each success rate, its frames and failures, and its mean time per frame (mean over objects)."""
+    if not summaries:
+        raise ValueError("no summaries to tabulate")
+    metrics = list(next(iter(summaries.values())).mean_over_objects)
+    name_w = max([len("method")] + [len(m) for m in summaries])
+    col_w = max([9] + [len(m) for m in metrics])
+    head = f"{'method':<{name_w}}  {'frames':>6}  {'failed':>6}  " + "  ".join(f"{m:>{col_w}}" for m in metrics)
+    lines = [head + f"  {'ms/frame':>8}", "-" * (len(head) + 10)]
+    for method, s in summaries.items():
+        cells = "  ".join(f"{100 * s.mean_over_objects[m]:>{col_w - 1}.1f}%" if m in s.mean_over_objects
+                          else f"{'-':>{col_w}}" for m in metrics)
+        ms = 1000 * float(np.mean(list(s.mean_time_s.values())))
+        lines.append(f"{method:<{name_w}}  {sum(s.frames_per_object.values()):>6}  "
+                     f"{sum(s.failed_per_object.values()):>6}  {cells}  {ms:>8.1f}")
+    return "\n".join(lines)
+
+
 def write_report(
     out_dir: str | os.PathLike, frames: Iterable[FrameResult], th: M.Thresholds = M.REFERENCE_THRESHOLDS
 ) -> Summary:

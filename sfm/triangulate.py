@@ -17,6 +17,10 @@ from typing import Literal
 
 import numpy as np
 
+#: the seed of COLMAP's RANSAC in two-view verification and of the triangulator (fixed: a capture gives the same
+#: model on every run)
+RANDOM_SEED = 0
+
 
 @dataclass(frozen=True)
 class Triangulated:
@@ -91,11 +95,12 @@ def triangulate(
             db.write_matches(i + 1, j + 1, np.ascontiguousarray(m, np.uint32))
     pair_file = work / "pairs.txt"
     pair_file.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in seen))
+    two_view = pycolmap.TwoViewGeometryOptions()
+    two_view.ransac.random_seed = RANDOM_SEED  # COLMAP seeds from the clock by default: runs would differ
     if verification == "colmap":
-        pycolmap.verify_matches(str(db_path), str(pair_file), options=pycolmap.TwoViewGeometryOptions())
+        pycolmap.verify_matches(str(db_path), str(pair_file), options=two_view)
     elif verification == "known-poses":
-        pycolmap.guided_geometric_verification(rec, str(db_path),
-                                               two_view_geometry_options=pycolmap.TwoViewGeometryOptions())
+        pycolmap.guided_geometric_verification(rec, str(db_path), two_view_geometry_options=two_view)
     else:
         raise ValueError(f"verification must be 'colmap' or 'known-poses', got {verification!r}")
     images = work / "images"
@@ -103,6 +108,7 @@ def triangulate(
     out = work / "model"
     out.mkdir(exist_ok=True)
     opts = pycolmap.IncrementalPipelineOptions()
+    opts.random_seed = RANDOM_SEED
     opts.ba_refine_focal_length = opts.ba_refine_principal_point = opts.ba_refine_extra_params = False
     result = pycolmap.triangulate_points(rec, str(db_path), str(images), str(out), clear_points=True,
                                          options=opts, refine_intrinsics=False)

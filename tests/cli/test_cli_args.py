@@ -55,12 +55,13 @@ def test_estimate_flags():
     from onepose_jax.cli import estimate
 
     a = estimate.parse_args("M S1 S2 --out O --weights W --baseline sift --size 128 --thr 0.2 --pnp-threshold 8 "
-                            "--no-refine".split())
+                            "--no-refine --batch 8 --no-pictures".split())
     assert a == estimate.EstimateArgs(model=Path("M"), sequences=(Path("S1"), Path("S2")), out=Path("O"),
                                       weights=Path("W"), baseline="sift", size=128, thr=0.2, pnp_threshold=8.0,
-                                      no_refine=True)
+                                      no_refine=True, batch=8, no_pictures=True)
     d = estimate.parse_args(["M", "S"])
     assert d.weights is None and d.baseline == "none" and d.pnp_threshold == 3.3 and not d.no_refine
+    assert d.batch == 4 and not d.no_pictures
 
 
 def test_evaluate_matcher_flags():
@@ -85,8 +86,9 @@ def test_evaluate_flags():
 
 
 def test_demo_flags():
-    a = demo.parse_args("--out O --object vase --pairs 2 --size 128 --weights W --seed 3".split())
-    assert a == demo.DemoArgs(out=Path("O"), object="vase", pairs=2, size=128, weights=Path("W"), seed=3)
+    a = demo.parse_args("--out O --object vase --size 128 --preset tiny --weights W --loftr-weights L --no-sift".split())
+    assert a == demo.DemoArgs(out=Path("O"), object="vase", size=128, preset="tiny", weights=Path("W"),
+                              loftr_weights=Path("L"), no_sift=True)
     assert demo.parse_args([]) == demo.DemoArgs()
 
 
@@ -195,6 +197,9 @@ def _bad_inputs(tmp: Path) -> list[tuple[list[str], int, str]]:
         (["evaluate-sfm", "--crop-size", "60", "--out", str(tmp / "m")], 2, "--crop-size must be"),
         (["evaluate-matcher", str(tmp), "--models", "A", "B", "--weights", str(tmp)], 2, "names 2 object models for 1"),
         (["estimate", str(tmp), str(tmp), "--size", "100"], 2, "--size must be a multiple of 8"),
+        (["estimate", str(tmp), str(tmp), "--batch", "0"], 2, "--batch must be >= 1"),
+        (["demo", "--size", "60"], 2, "--size must be a multiple of 8 and >= 64"),
+        (["demo", "--loftr-weights", str(tmp / "none")], 1, "no such checkpoint folder"),
         (["estimate", str(tmp), str(tmp)], 1, "not a sequence folder of the OnePose layout"),
         (["estimate", str(tmp), str(tmp), "--weights", str(tmp / "none")], 1, "no such checkpoint folder"),
         (["evaluate-matcher", str(tmp), "--models", str(tmp / "none"), "--weights", str(tmp)], 1,

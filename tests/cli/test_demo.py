@@ -1,25 +1,45 @@
-"""`onepose demo` (the README's main job) runs end to end with the shipped weights and writes what it says."""
+"""`onepose demo` (the README's main job) runs the whole pose pipeline with the shipped weights: render a held-out
+object, reconstruct it, estimate the test sequence with ours and SIFT, and write what it says."""
 
 import json
 
+import numpy as np
 import pytest
 from onepose_jax.cli.main import main
 
 
 @pytest.mark.slow
-def test_demo_writes_pictures_and_figures(tmp_path, capsys):
+def test_demo_reconstructs_estimates_and_writes_pictures(tmp_path, capsys):
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--pairs", "2"]) == 0
+    assert main(["demo", "--out", str(out), "--preset", "small"]) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["split"] == "val"  # a held-out object
-    for name in ("loftr", "sift"):
-        fig = summary["figures"][name]
-        assert fig["n_pairs"] == 2 and 0.0 <= fig["precision"] <= 1.0 and fig["matches_per_pair"] >= 0
-        assert (out / f"matches_{name}.png").stat().st_size > 1000
-    # the rendered capture is a valid OnePose-layout object that the reader accepts
-    from onepose_jax.data.onepose import read_object
+    assert summary["split"] == "val" and summary["preset"] == "small"  # a held-out object
+    assert summary["points"] > 50 and summary["reference_sequence"] != summary["test_sequence"]
+    from onepose_jax.data.onepose import read_sequence
+    from onepose_jax.eval.report import read_json
+    from onepose_jax.sfm.object_model import ObjectModel
 
-    obj = read_object(out / "capture" / summary["object"])
-    assert len(obj.sequence_dirs) == 2 and len(obj.sequence(0).names) > 0
+    assert ObjectModel.load(out / "model" / "object_model").num_points == summary["points"]
+    test = out / "capture" / summary["object"] / summary["test_sequence"]
+    names = list(read_sequence(test).names)
     printed = capsys.readouterr().out
-    assert "loftr" in printed and "sift" in printed
+    for method in ("ours", "sift"):
+        fig = summary["figures"][method]
+        assert fig["frames"] == len(names) == 4 and 0 <= fig["failed"] <= 4
+        assert all(0.0 <= v <= 1.0 for v in fig["rates"].values()) and fig["ms_per_frame"] > 0
+        # the table's figures are the scored frames of results.json
+        frames = read_json(out / "estimate" / method / "results.json")
+        assert [fr.frame for fr in frames] == names
+        rate = np.mean([not fr.failed and fr.errors["R_err_deg"] < 5 and fr.errors["t_err_cm"] < 5 for fr in frames])
+        assert fig["rates"]["5cm5deg"] == pytest.approx(rate)
+        row = next(line for line in printed.splitlines() if line.startswith(f"{method} ") and "%" in line)
+        assert f"{100 * rate:.1f}%" in row
+        assert (out / "estimate" / method / "pictures" / f"{summary['object']}__{test.name}.png").stat().st_size > 1000
+    assert (out / "estimate" / "cm_degree_curve.png").stat().st_size > 1000
+    # the shipped weights find the pose of the easiest held-out object in at least one test frame
+    assert summary["figures"]["ours"]["rates"]["5cm5deg"] > 0
+
+
+def test_demo_refuses_an_unknown_object(capsys):
+    assert main(["demo", "--object", "teapot"]) == 2
+    assert "not a bundled validation object" in capsys.readouterr().err

@@ -69,17 +69,57 @@ def test_too_few_matches_are_recorded_failures(capture):
     assert all(fr.failed and fr.failure == "too-few-matches" for fr in frames)
 
 
+@pytest.fixture(scope="module")
+def model_dir(capture, tmp_path_factory):
+    """A coarse object model of the capture's reference sequence (`onepose reconstruct`)."""
+    from onepose_jax.cli.main import main
+
+    out = tmp_path_factory.mktemp("model")
+    assert main(["reconstruct", str(capture), "--out", str(out), "--down-ratio", "1", "--covis-num", "3",
+                 "--every-neighbour", "--no-refine", "--no-progress"]) == 0
+    return out
+
+
 @pytest.mark.slow
-def test_the_command_estimates_and_scores_with_a_checkpoint_and_sift(capture, tmp_path, capsys):
+def test_batched_frames_match_as_each_frame_alone(capture, model_dir):
+    """The shipped matcher on the test frames in one padded batch (3 frames -> a batch of 4) gives each frame
+    the matches it gets alone (to float round-off in the pixels), and the poses that follow are the same where
+    PnP has a determined consensus (a 5-6 inlier RANSAC pose of a bad frame moves with 1e-5 px changes)."""
+    from onepose_jax.eval.estimate import query_views
+    from onepose_jax.eval.match_2d3d import matcher_2d3d
+    from onepose_jax.nets.pretrained import load_matcher
+    from onepose_jax.sfm.object_model import ObjectModel
+
+    seq = sorted(p for p in capture.iterdir() if p.is_dir())[-1]
+    net, _ = load_matcher()
+    match = matcher_2d3d(net, ObjectModel.load(model_dir / "object_model"), thr=0.05, max_batch=4)
+    images = np.stack([v[1] for v in query_views(seq, 128)])
+    batched = match.batch(images)
+    assert len(batched) == len(images) == 3
+    found = 0
+    for image, (pts_b, pix_b) in zip(images, batched, strict=True):
+        pts_1, pix_1 = match(image)
+        np.testing.assert_array_equal(pts_b, pts_1)  # the same points, in the same order
+        np.testing.assert_allclose(pix_b, pix_1, atol=1e-3)
+        found += len(pts_1)
+    assert found > 0  # the comparison is over real matches
+    one = estimate_sequence(match, seq, EstimateConfig(size=128, batch=1))
+    many = estimate_sequence(match, seq, EstimateConfig(size=128, batch=4))
+    for a, b in zip(one, many, strict=True):
+        assert (a["frame"], a["status"], a["matches"]) == (b["frame"], b["status"], b["matches"])
+        if a["T_cam_obj"] is not None and min(a["inliers"], b["inliers"]) >= 10:
+            np.testing.assert_allclose(a["T_cam_obj"], b["T_cam_obj"], atol=1e-3)
+
+
+@pytest.mark.slow
+def test_the_command_estimates_and_scores_with_a_checkpoint_and_sift(capture, model_dir, tmp_path, capsys):
     from flax import nnx
     from onepose_jax.cli.main import main
     from onepose_jax.nets.checkpoint import save_model
     from onepose_jax.nets.configs import MATCHER_TINY
     from onepose_jax.nets.matcher import OnePosePlusMatcher
 
-    model_out = tmp_path / "model"
-    assert main(["reconstruct", str(capture), "--out", str(model_out), "--down-ratio", "1", "--covis-num", "3",
-                 "--every-neighbour", "--no-refine", "--no-progress"]) == 0
+    model_out = model_dir
     weights = tmp_path / "matcher"
     save_model(weights, OnePosePlusMatcher(MATCHER_TINY, rngs=nnx.Rngs(0)), MATCHER_TINY)
     seq = sorted(p for p in capture.iterdir() if p.is_dir())[-1]
@@ -94,3 +134,5 @@ def test_the_command_estimates_and_scores_with_a_checkpoint_and_sift(capture, tm
         assert len(recs) == 3 and {r["status"] for r in recs} <= {"ok", "too-few-matches", "no-solution"}
         solved = [r for r in recs if r["T_cam_obj"] is not None]
         assert len(list((out / method / seq.name / "poses").iterdir())) == len(solved)
+        assert (out / method / "pictures" / f"{capture.name}__{seq.name}.png").stat().st_size > 1000
+    assert (out / "cm_degree_curve.png").stat().st_size > 1000

@@ -154,6 +154,20 @@ def test_table_is_fixed_width_and_shows_the_numbers():
         assert ln[col - 1] == "%"
 
 
+def test_methods_table_has_one_row_per_method_with_its_mean_over_objects():
+    ours = [_frame("a", 0, _T())] + [_frame("b", i, _T(angle=10.0)) for i in range(3)]  # 50 % over objects
+    sift = [_frame("a", 0, None, failure="too-few-matches")] + [_frame("b", i, _T()) for i in range(3)]
+    lines = R.methods_table({"ours": R.summarize(ours), "sift": R.summarize(sift)}).splitlines()
+    assert lines[0].split()[:3] == ["method", "frames", "failed"] and lines[0].split()[-1] == "ms/frame"
+    rows = {ln.split()[0]: ln.split() for ln in lines[2:]}
+    assert rows["ours"][1:3] == ["4", "0"] and rows["sift"][1:3] == ["4", "1"]
+    col = lines[0].split().index("5cm5deg")
+    assert rows["ours"][col] == "50.0%" and rows["sift"][col] == "50.0%"
+    assert rows["ours"][lines[0].split().index("1cm1deg")] == "50.0%"
+    with pytest.raises(ValueError, match="no summaries"):
+        R.methods_table({})
+
+
 def test_write_report_and_command_line(tmp_path, capsys):
     frames = _sample_frames()
     s = R.write_report(tmp_path / "out", frames)

@@ -111,6 +111,24 @@ def test_a_rerun_skips_finished_stages_and_gives_the_same_model(reconstructed, s
     np.testing.assert_array_equal(a.track_start, b.track_start)
 
 
+def test_triangulation_is_the_same_on_every_run(reconstructed, small_capture, tmp_path):
+    """COLMAP's verification and triangulator seed from the clock unless told otherwise (the point count then
+    varied from run to run on the same matches); `sfm.triangulate` fixes their seeds."""
+    from onepose_jax.sfm.reconstruct import ReconstructConfig, _split, read_capture
+    from onepose_jax.sfm.triangulate import triangulate
+
+    cap = read_capture(small_capture, ReconstructConfig(down_ratio=1))
+    stages = reconstructed / "stages"
+    kp, pairs = np.load(stages / "keypoints.npz"), np.load(stages / "pairs.npz")["pairs"]
+    before = np.load(stages / "triangulate.npz")
+    for run in range(2):
+        t = triangulate(tmp_path / str(run), list(cap.names), cap.K, cap.T_cam_obj,
+                        (cap.images.shape[2], cap.images.shape[1]), _split(kp["keypoints"], kp["kp_offsets"]),
+                        pairs, _split(kp["index_matches"], kp["match_offsets"]))
+        np.testing.assert_array_equal(t.points, before["points"])
+        np.testing.assert_array_equal(t.obs_kp, before["obs_kp"])
+
+
 def test_refinement_moves_points_by_subpixel_amounts(reconstructed):
     """The depth solve moves points along their rays by at most a few pixels' worth (the fine window is +-8 px),
     and most tracks converge."""
