@@ -8,9 +8,10 @@ as a user with a phone capture of an object would:
    -> an object model (`sfm.reconstruct`);
 2. `onepose estimate` of the test sequence against it with the shipped 2D-3D matcher, PnP-RANSAC and the
    pose refinement, beside the SIFT baseline (a SIFT SfM of the same reference images, 2D-3D ratio matching,
-   the same PnP) in the same run (`eval.estimate.estimate_methods`);
+   the same PnP) in the same run;
 3. the table of both (cm-degree, ADD, Proj2D, ms per frame), the box pictures and the success-rate curves.
 
+Steps 1-3 are `eval.pose_eval.run_pose_eval`, the pipeline of `onepose evaluate-poses` (all validation objects).
 The same stages run on any capture in the OnePose layout with `onepose reconstruct` and `onepose estimate`.
 """
 
@@ -32,10 +33,11 @@ HELP = "render a held-out object, reconstruct it, estimate its poses in a test s
 class DemoArgs:
     """Render a bundled validation object, reconstruct it from its reference sequence, estimate its pose in
     every frame of its test sequence with the shipped matcher and with SIFT; print the table and write
-    <out>/summary.json, <out>/estimate/<method>/pictures/*.png and <out>/estimate/cm_degree_curve.png."""
+    <out>/summary.json, <out>/<method>/results.json, <out>/estimate/<object>/<method>/pictures/*.png and
+    <out>/cm_degree_curve.png."""
 
     out: Path = Path("out/demo")
-    """output folder (capture/, model/, estimate/, summary.json)"""
+    """output folder (capture/, models/, estimate/, <method>/, summary.json)"""
     object: str = "book"
     """bundled validation object to render (others: domino, stone, whitemug, vase)"""
     size: int = 256
@@ -80,12 +82,11 @@ def run(argv: list[str]) -> int:
         bundled = dataclasses.replace(bundled, preset=args.preset)
     from onepose_jax.cli.estimate import load_matcher_weights
     from onepose_jax.data.onepose import read_object
-    from onepose_jax.eval.estimate import EstimateConfig, estimate_methods, sift_baseline
-    from onepose_jax.eval.match_2d3d import matcher_2d3d
+    from onepose_jax.eval.estimate import EstimateConfig
     from onepose_jax.eval.match_eval import load_loftr_model, render_objects
+    from onepose_jax.eval.pose_eval import run_pose_eval
     from onepose_jax.eval.report import methods_table
     from onepose_jax.ops.files import atomic_write_text
-    from onepose_jax.sfm.reconstruct import ReconstructConfig, reconstruct
 
     t_start = time.perf_counter()
     loftr, _ = load_loftr_model(args.loftr_weights)  # before rendering: a bad checkpoint fails fast
@@ -93,30 +94,22 @@ def run(argv: list[str]) -> int:
     out = args.out
     [(obj_dir, t_render)] = render_objects(bundled, [obj], out / "capture", reuse=False)
     seqs = read_object(obj_dir).sequence_dirs
-    t0 = time.perf_counter()
-    model, report = reconstruct(obj_dir, out / "model", loftr, ReconstructConfig(sequences=(0,), down_ratio=1, image_size=args.size),
-                                force=True)
-    t_sfm = time.perf_counter() - t0
-    print(f"reconstructed {obj_dir.name} from {report['frames']} reference views: {model.num_points} points "
-          f"in {t_sfm:.1f} s")
-    methods = {"ours": matcher_2d3d(net, model)}
-    if not args.no_sift:
-        methods["sift"] = sift_baseline(model, out / "estimate" / "sift_sfm", args.size)
-    t0 = time.perf_counter()
-    summaries = estimate_methods(methods, [seqs[-1]], out / "estimate", EstimateConfig(size=args.size))
-    t_estimate = time.perf_counter() - t0
+    result = run_pose_eval([obj_dir], out, net, loftr, config=EstimateConfig(size=args.size), sift=not args.no_sift,
+                           force=True)
+    summaries = result.summaries
     figures = {m: {"rates": s.mean_over_objects, "frames": sum(s.frames_per_object.values()),
                    "failed": sum(s.failed_per_object.values()),
                    "ms_per_frame": 1000 * sum(s.mean_time_s.values()) / len(s.mean_time_s)}
                for m, s in summaries.items()}
     summary = {"object": obj.dir_name, "split": obj.split, "preset": bundled.preset, "size": args.size,
-               "reference_sequence": seqs[0].name, "test_sequence": seqs[-1].name, "points": model.num_points,
-               "seconds": {"render": t_render, "reconstruct": t_sfm, "estimate": t_estimate,
-                           "total": time.perf_counter() - t_start},
+               "reference_sequence": seqs[0].name, "test_sequence": seqs[-1].name,
+               "points": result.points[obj.dir_name],
+               "seconds": {"render": t_render, **result.seconds[obj.dir_name], "total": time.perf_counter() - t_start},
                "figures": figures}
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=1) + "\n")
     print(f"\n{obj.dir_name}, test sequence {seqs[-1].name} ({figures['ours']['frames']} frames):\n")
     print(methods_table(summaries))
-    print(f"\nwrote {out / 'summary.json'}, the box pictures in {out / 'estimate'}/<method>/pictures/ and "
-          f"{out / 'estimate' / 'cm_degree_curve.png'} ({summary['seconds']['total']:.0f} s in all)")
+    pictures = out / "estimate" / obj.dir_name
+    print(f"\nwrote {out / 'summary.json'}, the box pictures in {pictures}/<method>/pictures/ and "
+          f"{out / 'cm_degree_curve.png'} ({summary['seconds']['total']:.0f} s in all)")
     return 0

@@ -14,8 +14,8 @@ from onepose_jax.cli import train as train_cli
 from onepose_jax.cli._args import UsageError
 from onepose_jax.cli.main import is_user_error, main
 
-COMMANDS = ("bench", "convert", "demo", "estimate", "evaluate", "evaluate-matcher", "evaluate-sfm", "import-model",
-            "reconstruct", "render", "report", "train")
+COMMANDS = ("bench", "convert", "demo", "estimate", "evaluate", "evaluate-matcher", "evaluate-poses", "evaluate-sfm",
+            "import-model", "reconstruct", "render", "report", "train")
 
 # ------------------------------------------------------------------------------------ documented flags
 
@@ -90,6 +90,18 @@ def test_demo_flags():
     assert a == demo.DemoArgs(out=Path("O"), object="vase", size=128, preset="tiny", weights=Path("W"),
                               loftr_weights=Path("L"), no_sift=True)
     assert demo.parse_args([]) == demo.DemoArgs()
+
+
+def test_evaluate_poses_flags():
+    from onepose_jax.cli import evaluate_poses
+
+    a = evaluate_poses.parse_args("C1 C2 --out O --weights W --loftr-weights L --size 128 --crop detect --no-sift "
+                                  "--force".split())
+    assert a == evaluate_poses.EvaluatePosesArgs(captures=(Path("C1"), Path("C2")), out=Path("O"), weights=Path("W"),
+                                                 loftr_weights=Path("L"), size=128, crop="detect", no_sift=True,
+                                                 force=True)
+    d = evaluate_poses.parse_args([])
+    assert d.captures == () and d.crop == "gt-box" and d.size == 256 and not d.no_sift
 
 
 def test_bench_flags():
@@ -199,6 +211,9 @@ def _bad_inputs(tmp: Path) -> list[tuple[list[str], int, str]]:
         (["estimate", str(tmp), str(tmp), "--size", "100"], 2, "--size must be a multiple of 8"),
         (["estimate", str(tmp), str(tmp), "--batch", "0"], 2, "--batch must be >= 1"),
         (["demo", "--size", "60"], 2, "--size must be a multiple of 8 and >= 64"),
+        (["evaluate-poses", "--size", "60"], 2, "--size must be a multiple of 8 and >= 64"),
+        (["evaluate-poses", str(tmp / "nocap")], 1, "no box3d_corners.txt"),
+        (["evaluate-poses", "--weights", str(tmp / "none")], 1, "no such checkpoint folder"),
         (["demo", "--loftr-weights", str(tmp / "none")], 1, "no such checkpoint folder"),
         (["estimate", str(tmp), str(tmp)], 1, "not a sequence folder of the OnePose layout"),
         (["estimate", str(tmp), str(tmp), "--weights", str(tmp / "none")], 1, "no such checkpoint folder"),

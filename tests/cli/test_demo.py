@@ -19,7 +19,7 @@ def test_demo_reconstructs_estimates_and_writes_pictures(tmp_path, capsys):
     from onepose_jax.eval.report import read_json
     from onepose_jax.sfm.object_model import ObjectModel
 
-    assert ObjectModel.load(out / "model" / "object_model").num_points == summary["points"]
+    assert ObjectModel.load(out / "models" / summary["object"] / "object_model").num_points == summary["points"]
     test = out / "capture" / summary["object"] / summary["test_sequence"]
     names = list(read_sequence(test).names)
     printed = capsys.readouterr().out
@@ -28,14 +28,15 @@ def test_demo_reconstructs_estimates_and_writes_pictures(tmp_path, capsys):
         assert fig["frames"] == len(names) == 4 and 0 <= fig["failed"] <= 4
         assert all(0.0 <= v <= 1.0 for v in fig["rates"].values()) and fig["ms_per_frame"] > 0
         # the table's figures are the scored frames of results.json
-        frames = read_json(out / "estimate" / method / "results.json")
+        frames = read_json(out / method / "results.json")
         assert [fr.frame for fr in frames] == names
         rate = np.mean([not fr.failed and fr.errors["R_err_deg"] < 5 and fr.errors["t_err_cm"] < 5 for fr in frames])
         assert fig["rates"]["5cm5deg"] == pytest.approx(rate)
         row = next(line for line in printed.splitlines() if line.startswith(f"{method} ") and "%" in line)
         assert f"{100 * rate:.1f}%" in row
-        assert (out / "estimate" / method / "pictures" / f"{summary['object']}__{test.name}.png").stat().st_size > 1000
-    assert (out / "estimate" / "cm_degree_curve.png").stat().st_size > 1000
+        sheet = out / "estimate" / summary["object"] / method / "pictures" / f"{summary['object']}__{test.name}.png"
+        assert sheet.stat().st_size > 1000
+    assert (out / "cm_degree_curve.png").stat().st_size > 1000
     # the shipped weights find the pose of the easiest held-out object in at least one test frame
     assert summary["figures"]["ours"]["rates"]["5cm5deg"] > 0
 

@@ -1,0 +1,92 @@
+"""`onepose evaluate-poses`: held-out pose estimation over several objects, ours beside SIFT (docs/pose.md).
+
+    onepose evaluate-poses [CAPTURE ...] --out DIR [--weights W] [--loftr-weights L] [--size 256]
+                           [--crop gt-box|detect] [--no-sift] [--force]
+
+Each object folder's reference (first) sequence is reconstructed with our SfM, its test (last) sequence is
+estimated against that model with the 2D-3D matcher and with the SIFT baseline, and the frames of all objects
+are scored together (per object, the reference's mean over objects, pooled): `eval.pose_eval`, the pipeline
+`onepose demo` runs on one object. Without captures, the bundled validation objects are rendered first into
+`<out>/captures` (or reused when already there).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from onepose_jax.cli._args import UsageError, check_weights, parse
+from tyro.conf import Positional
+
+COMMAND = "evaluate-poses"
+HELP = "held-out 6-DoF pose figures over several objects (reconstruct + estimate), ours beside SIFT"
+
+
+@dataclass(frozen=True)
+class EvaluatePosesArgs:
+    """Reconstruct each object from its reference sequence, estimate its test sequence with the 2D-3D matcher
+    and with SIFT, score all frames together; write <out>/<method>/results.json|csv, summary.txt,
+    <out>/cm_degree_curve.png, <out>/report.json and the box pictures under <out>/estimate/."""
+
+    captures: Positional[tuple[Path, ...]] = ()
+    """object folders of the OnePose layout with a reference and a test sequence (none: the bundled validation
+    objects, rendered into <out>/captures)"""
+    out: Path = Path("out/evaluate_poses")
+    """output folder"""
+    weights: Path | None = None
+    """2D-3D matcher checkpoint folder (None: the shipped matcher_tiny)"""
+    loftr_weights: Path | None = None
+    """LoFTR checkpoint of the SfM and the detector (None: the shipped loftr_sfm_tiny)"""
+    size: int = 256
+    """side of the reference and query crops, a multiple of 8 and >= 64"""
+    crop: Literal["gt-box", "detect"] = "gt-box"
+    """how the query crops are found (`onepose estimate --crop`)"""
+    no_sift: bool = False
+    """skip the SIFT baseline"""
+    force: bool = False
+    """redo the reconstructions even where a model is there"""
+
+
+def parse_args(argv: list[str]) -> EvaluatePosesArgs:
+    return parse(EvaluatePosesArgs, argv, prog="onepose evaluate-poses")
+
+
+def run(argv: list[str]) -> int:
+    args = parse_args(argv)
+    if args.size % 8 or args.size < 64:
+        raise UsageError(f"--size must be a multiple of 8 and >= 64, got {args.size}")
+    check_weights(args.weights)
+    check_weights(args.loftr_weights)
+    for c in args.captures:
+        if not (c / "box3d_corners.txt").is_file():
+            raise FileNotFoundError(f"{c}: not an object folder of the OnePose layout (no box3d_corners.txt)")
+    from onepose_jax.cli.estimate import load_matcher_weights
+    from onepose_jax.eval.estimate import EstimateConfig
+    from onepose_jax.eval.match_eval import load_loftr_model, render_objects
+    from onepose_jax.eval.pose_eval import run_pose_eval
+    from onepose_jax.eval.report import format_table, methods_table
+    from onepose_jax.ops.files import atomic_write_text
+
+    loftr, _ = load_loftr_model(args.loftr_weights)  # before rendering: a bad checkpoint fails fast
+    net = load_matcher_weights(args.weights)
+    captures = list(args.captures)
+    if not captures:
+        from onepose_jax.data.synth import load_bundled
+
+        bundled = load_bundled("default")
+        captures = [d for d, _ in render_objects(bundled, bundled.split("val"), args.out / "captures")]
+    result = run_pose_eval(captures, args.out, net, loftr, config=EstimateConfig(size=args.size, crop=args.crop),
+                           sift=not args.no_sift, force=args.force)
+    report = {"captures": [str(c) for c in captures], "crop": args.crop, "size": args.size,
+              "weights": str(args.weights or "matcher_tiny (shipped)"), "points": result.points,
+              "seconds": result.seconds,
+              "mean_over_objects": {m: s.mean_over_objects for m, s in result.summaries.items()},
+              "per_object": {m: s.per_object for m, s in result.summaries.items()}}
+    atomic_write_text(args.out / "report.json", json.dumps(report, indent=1) + "\n")
+    for method, summary in result.summaries.items():
+        print(f"\n{method}:\n{format_table(summary)}")
+    print(f"\n{methods_table(result.summaries)}")
+    print(f"\nwrote {args.out / 'report.json'}, {args.out}/<method>/results.json and {args.out / 'cm_degree_curve.png'}")
+    return 0
