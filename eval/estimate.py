@@ -10,7 +10,9 @@ pose); `ops.pnp.refine_pose` refines it on the inliers (points padded to size bu
 one compiled solve per bucket). The pose `T_cam_obj` does not depend on the crop: it is the camera's pose.
 
 Records (`estimate_sequence`) are JSON-ready dicts: frame, status ("ok" or the PnP failure), matches,
-inliers, T_cam_obj (4x4 list or None) and seconds per stage (match, pnp, refine). `write_estimates` writes
+inliers, T_cam_obj (4x4 list or None), seconds per stage (match, pnp, refine) and, where refined, error_px: the
+inliers' RMS reprojection error under PnP's and the refined pose and which one was kept (the refined one only
+where it is not worse: the refinement never raises the error). `write_estimates` writes
 them as `<out>/<sequence>/estimates.json` and each solved pose as `<out>/<sequence>/poses/<frame>.txt` (the
 4x4 text format of `poses_ba/`); `frame_results` turns them into `eval.report.FrameResult`s against the
 sequence's true poses (ADD(-S) and Proj2D where the object folder holds `model.ply`, `diameter.txt` and the
@@ -116,11 +118,35 @@ def _solve(pts3d: np.ndarray, pts2d: np.ndarray, K: np.ndarray, config: Estimate
     t2 = time.perf_counter()
     T, status = pnp.T_cam_obj, pnp.status
     seconds = {"match": match_seconds, "pnp": t2 - t1}
+    extra = {}
     if pnp.ok and config.refine and pnp.inliers.sum() >= 3:
-        T, _ = refine_padded(pnp.T_cam_obj, pts3d[pnp.inliers], pts2d[pnp.inliers], K, config.refine_config)
+        X, x = pts3d[pnp.inliers], pts2d[pnp.inliers]
+        T_ref, _ = refine_padded(pnp.T_cam_obj, X, x, K, config.refine_config)
+        before, after = inlier_error(pnp.T_cam_obj, X, x, K), inlier_error(T_ref, X, x, K)
+        # the refinement never leaves a pose with a larger error than PnP's (a float32 solve can end there)
+        if np.isfinite(after) and after <= before:
+            T = T_ref
+        extra = {"error_px": {"pnp": _finite(before), "refined": _finite(after),
+                              "kept": "refined" if T is T_ref else "pnp"}}
         seconds["refine"] = time.perf_counter() - t2
     return {"status": status, "matches": int(len(pts3d)), "inliers": int(pnp.inliers.sum()),
-            "T_cam_obj": None if T is None else T.tolist(), "seconds": seconds}
+            "T_cam_obj": None if T is None else T.tolist(), "seconds": seconds, **extra}
+
+
+def _finite(v: float) -> float | None:
+    return v if np.isfinite(v) else None
+
+
+def inlier_error(T: np.ndarray, points3d: np.ndarray, points2d: np.ndarray, K: np.ndarray) -> float:
+    """Root-mean-square reprojection error (px, float64) of matches under a pose; inf where a point is at or
+    behind the camera."""
+    from onepose_jax.ops.geometry import project, transform_points
+
+    uv, z = project(np.asarray(K, np.float64), transform_points(np.asarray(T, np.float64),
+                                                                 np.asarray(points3d, np.float64)))
+    if np.any(z <= 0):
+        return float("inf")
+    return float(np.sqrt(np.mean(np.sum((uv - np.asarray(points2d, np.float64)) ** 2, axis=-1))))
 
 
 def _warm_refine(K: np.ndarray, config: RefineConfig) -> None:

@@ -55,7 +55,9 @@ class PnPConfig:
 
 class PnPResult(NamedTuple):
     """T_cam_obj [4, 4] float64 (None on failure unless identity_on_failure), inliers [k] bool, and status:
-    "ok", "too-few-matches", "no-solution" or "opencv-error: <message>"."""
+    "ok", "too-few-matches" (fewer finite matches than `min_matches`; NaN or inf rows are dropped),
+    "degenerate-points" / "degenerate-inliers" (all points / the inliers on one line: the rotation about it is
+    free), "no-solution" or "opencv-error: <message>"."""
 
     T_cam_obj: np.ndarray | None
     inliers: np.ndarray
@@ -79,16 +81,23 @@ def ransac_pnp(points3d: Float[np.ndarray, "k 3"], points2d: Float[np.ndarray, "
     K = np.asarray(K, np.float64)
     if K.shape != (3, 3):
         raise ValueError(f"K must be 3x3, got {K.shape}")
+    if not np.all(np.isfinite(K)):
+        raise ValueError("K has non-finite entries")
     none = np.zeros(len(X), bool)
 
     def failure(status: str) -> PnPResult:
         return PnPResult(np.eye(4) if config.identity_on_failure else None, none, status)
 
-    if len(X) < config.min_matches:
+    finite = np.isfinite(X).all(1) & np.isfinite(x).all(1)  # a NaN or inf match is no match
+    rows = np.flatnonzero(finite)
+    if len(rows) < config.min_matches:
         return failure("too-few-matches")
+    if _collinear(X[rows]):
+        return failure("degenerate-points")
     cv2.setRNGSeed(config.seed)
     try:
-        ok, rvec, tvec, idx = cv2.solvePnPRansac(X * config.scale, x, K, np.zeros(8), reprojectionError=config.threshold_px,
+        ok, rvec, tvec, idx = cv2.solvePnPRansac(X[rows] * config.scale, x[rows], K, np.zeros(8),
+                                                 reprojectionError=config.threshold_px,
                                                  iterationsCount=config.iterations, confidence=config.confidence,
                                                  flags=cv2.SOLVEPNP_EPNP)
     except cv2.error as err:
@@ -98,9 +107,22 @@ def ransac_pnp(points3d: Float[np.ndarray, "k 3"], points2d: Float[np.ndarray, "
     T = np.eye(4)
     T[:3, :3] = cv2.Rodrigues(rvec)[0]
     T[:3, 3] = tvec.reshape(3) / config.scale
+    if not np.all(np.isfinite(T)):
+        return failure("no-solution")
     inliers = none.copy()
-    inliers[idx.reshape(-1)] = True
+    inliers[rows[idx.reshape(-1)]] = True
+    if _collinear(X[inliers]):  # a pose that only a line of points supports is free to turn about it
+        return failure("degenerate-inliers")
     return PnPResult(T, inliers, "ok")
+
+
+def _collinear(X: np.ndarray, rel: float = 1e-6) -> bool:
+    """Whether points [k, 3] lie on one line (or one point): the second singular value of the centred set is
+    under `rel` of the first."""
+    if len(X) < 3:
+        return True
+    s = np.linalg.svd(X - X.mean(0), compute_uv=False)
+    return bool(s[1] <= rel * max(s[0], 1e-300))
 
 
 # ------------------------------------------------------------------------------------- refinement

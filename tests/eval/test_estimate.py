@@ -61,6 +61,39 @@ def test_exact_matches_give_the_true_poses(capture, tmp_path, refine):
     assert json.loads((folder / "estimates.json").read_text()) == records
 
 
+def test_the_refinement_never_raises_the_inliers_error(monkeypatch):
+    """Over noisy scenes with outliers the kept pose's inlier error is at most PnP's; and where the solve ends
+    worse (forced here), PnP's pose is kept and the record says so."""
+    from onepose_jax.eval import estimate as E
+    from onepose_jax.ops.geometry import project_points
+
+    K = np.array([[300.0, 0, 127.5], [0, 300.0, 127.5], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    cfg = EstimateConfig(size=256)
+    for seed in range(6):
+        X = rng.uniform(-0.1, 0.1, (60, 3))
+        T = np.eye(4)
+        T[:3, 3] = [0.01 * seed, 0.0, 0.6]
+        x = project_points(K, T, X) + rng.normal(scale=1.5, size=(60, 2))
+        x[:15] = rng.uniform(0, 255, (15, 2))
+        rec = E._solve(X, x, K, cfg, 0.0)
+        assert rec["status"] == "ok", rec["status"]
+        err = rec["error_px"]
+        assert err["refined"] <= err["pnp"] + 1e-12 and err["kept"] == "refined"
+    monkeypatch.setattr(E, "refine_padded", lambda T0, X, x, K, config=None: (T0 + _shift(), 0))
+    rec = E._solve(X, x, K, cfg, 0.0)
+    assert rec["error_px"]["kept"] == "pnp" and rec["error_px"]["refined"] > rec["error_px"]["pnp"]
+    from onepose_jax.ops.pnp import ransac_pnp
+
+    np.testing.assert_array_equal(rec["T_cam_obj"], ransac_pnp(X, x, K, cfg.pnp).T_cam_obj)
+
+
+def _shift():
+    S = np.zeros((4, 4))
+    S[0, 3] = 0.02  # 2 cm off: a worse pose
+    return S
+
+
 def test_too_few_matches_are_recorded_failures(capture):
     seq = sorted(p for p in capture.iterdir() if p.is_dir())[-1]
     records = estimate_sequence(lambda image: (np.zeros((3, 3)), np.zeros((3, 2))), seq, EstimateConfig(size=128))

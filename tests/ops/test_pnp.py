@@ -54,6 +54,29 @@ def test_failures_are_recorded_not_identity(unchecked):
         ransac_pnp(np.zeros((40, 3)), np.zeros((39, 2)), K)
 
 
+def test_nan_matches_are_dropped_and_degenerate_points_are_failures(unchecked):
+    X, x, T, bad = _scene(outliers=0.0)
+    Xn, xn = X.copy(), x.copy()
+    Xn[::7, 1] = np.nan  # a NaN in a point or a pixel: that match is no match
+    xn[3::7, 0] = np.inf
+    r = ransac_pnp(Xn, xn, K)
+    assert r.ok and not r.inliers[::7].any() and not r.inliers[3::7].any()
+    assert pose_errors(r.T_cam_obj, T)[0] < 0.5
+    nan = np.full_like(X, np.nan)
+    assert ransac_pnp(nan, x, K).status == "too-few-matches"
+    line = np.linspace(0, 1, len(X))[:, None] * np.array([[0.05, 0.02, 0.01]])  # all points on one line
+    r = ransac_pnp(line, x, K)
+    assert r.status == "degenerate-points" and r.T_cam_obj is None
+    # coplanar points are a valid PnP problem (a planar target): the pose comes back
+    flat = X.copy()
+    flat[:, 2] = 0.0
+    cam = flat @ T[:3, :3].T + T[:3, 3]
+    r = ransac_pnp(flat, (cam @ K.T)[:, :2] / (cam @ K.T)[:, 2:], K)
+    assert r.ok and pose_errors(r.T_cam_obj, T)[0] < 0.5
+    with pytest.raises(ValueError, match="non-finite"):
+        ransac_pnp(X, x, np.full((3, 3), np.nan))
+
+
 def test_refinement_reaches_the_scipy_optimum():
     from scipy.optimize import least_squares
 
