@@ -1,4 +1,5 @@
-"""`onepose bench nets`: time our jitted networks against the torch reference, side by side in one process.
+"""`onepose bench nets|pose`: time our jitted networks (nets) or the matcher plus PnP per frame with trained weights
+(pose) against the torch reference, side by side in one process.
 
 Pins the CPU affinity and torch's thread count before jax starts (XLA sizes its CPU thread pool from the
 affinity), runs the cases of `onepose_jax.eval.bench`, prints one block per case and a markdown table, and
@@ -26,8 +27,10 @@ class BenchArgs:
     """Side-by-side speed benchmark of our jitted networks and the torch reference (same weights, inputs and
     threads, interleaved runs; docs/benchmarks.md)."""
 
-    what: Positional[Literal["nets"]]
-    """what to benchmark: nets = the matcher and LoFTR networks"""
+    what: Positional[Literal["nets", "pose"]]
+    """what to benchmark: nets = the matcher and LoFTR networks (random weights, synthetic inputs); pose = the
+    matcher plus PnP per frame with trained weights on an object model's query frames (needs --model and
+    --sequence)"""
     reference_repo: Path | None = None
     """checkout of zju3dv/OnePose_Plus_Plus (model code) for the matcher's reference"""
     threads: int | None = None
@@ -52,6 +55,16 @@ class BenchArgs:
     """skip the per-stage timings"""
     json: Path | None = None
     """write the results here as JSON"""
+    model: Path | None = None
+    """pose: object model folder (`onepose reconstruct`'s <out> or <out>/object_model)"""
+    sequence: Path | None = None
+    """pose: query sequence folder (its gt-box `color/` crops)"""
+    weights: Path | None = None
+    """pose: matcher checkpoint folder (None: the shipped matcher_tiny)"""
+    frames: int = 4
+    """pose: evenly spaced query frames"""
+    size: int = 256
+    """pose: side of the query crops"""
 
 
 def parse_args(argv: list[str]) -> BenchArgs:
@@ -66,6 +79,8 @@ def _write_json(path: Path, payload: dict) -> None:
 
 def run(argv: list[str]) -> int:
     args = parse_args(argv)
+    if args.what == "pose":
+        return _run_pose(args, argv)
     if isinstance(args.max_matches, int) and args.max_matches <= 0:
         raise UsageError(f"--max-matches must be auto, default or a positive number, got {args.max_matches}")
     if not args.models or not args.points or not args.thresholds:
@@ -96,6 +111,38 @@ def run(argv: list[str]) -> int:
     out["threads"] = threads
     out["command"] = shlex.join(["onepose", "bench", *argv])
     print(markdown_table(out))
+    if args.json is not None:
+        _write_json(args.json, out)
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _run_pose(args: BenchArgs, argv: list[str]) -> int:
+    if args.reference_repo is None or args.model is None or args.sequence is None:
+        raise UsageError("bench pose needs --reference-repo, --model and --sequence")
+    if not (args.reference_repo / "src" / "models" / "OnePosePlus").is_dir():
+        raise NotADirectoryError(f"{args.reference_repo} is not a OnePose_Plus_Plus checkout "
+                                 "(src/models/OnePosePlus is missing)")
+    if args.frames < 1 or args.size % 8 or args.size < 64:
+        raise UsageError(f"--frames must be >= 1 and --size a multiple of 8 >= 64, got {args.frames}, {args.size}")
+    from onepose_jax.eval.bench import pin_threads
+
+    threads = pin_threads(args.threads)  # before jax starts its CPU backend
+    from onepose_jax.cli.estimate import load_matcher_weights
+    from onepose_jax.eval.bench import BenchSettings
+    from onepose_jax.eval.bench_pose import bench_pose, markdown_summary
+    from onepose_jax.sfm.object_model import ObjectModel
+
+    model_dir = args.model / "object_model" if (args.model / "object_model").is_dir() else args.model
+    model = ObjectModel.load(model_dir)
+    net = load_matcher_weights(args.weights)
+    settings = BenchSettings(repeats=args.repeats, warmup=args.warmup, dtype=args.dtype, precision=args.precision,
+                             max_matches=None if args.max_matches == "default" else args.max_matches,
+                             stages=not args.no_stages)
+    out = bench_pose(args.reference_repo, net, model, args.sequence, frames=args.frames, size=args.size,
+                     settings=settings, log=lambda s: print(s, flush=True))
+    out.update(threads=threads, command=shlex.join(["onepose", "bench", *argv]))
+    print(markdown_summary(out))
     if args.json is not None:
         _write_json(args.json, out)
         print(f"wrote {args.json}")

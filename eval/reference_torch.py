@@ -49,6 +49,39 @@ ONEPOSE_DEFAULT_CONFIG = {
 }
 
 
+def reference_matcher_config(config) -> dict:
+    """The reference's `model.OnePosePlus` config dict of a `nets.configs.MatcherConfig` (the inverse of
+    `nets.configs.matcher_config_from_reference`, which is checked here): builds the reference model at our
+    sizes, e.g. to run our trained weights in it (`nets.convert.to_torch_state_dict`)."""
+    from onepose_jax.nets.configs import matcher_config_from_reference
+
+    def layers(t) -> tuple[list[str], int]:
+        names = list(t.layer_names)
+        if len(names) % 2 == 0 and names == ["self", "cross"] * (len(names) // 2):
+            return ["self", "cross"], len(names) // 2
+        return names, 1
+
+    cfg = copy.deepcopy(ONEPOSE_DEFAULT_CONFIG)
+    cfg["loftr_backbone"]["resnetfpn"].update(initial_dim=config.backbone.initial_dim,
+                                              block_dims=list(config.backbone.block_dims))
+    cfg["keypoints_encoding"].update(descriptor_dim=config.coarse.d_model,
+                                     keypoints_encoder=list(config.keypoints_encoder))
+    names, n = layers(config.coarse)
+    cfg["loftr_coarse"].update(d_model=config.coarse.d_model, nhead=config.coarse.nhead, layer_names=names,
+                               layer_iter_n=n, attention=config.coarse.attention)
+    mc = config.match_coarse
+    cfg["coarse_matching"].update(thr=mc.thr, border_rm=mc.border_rm)
+    cfg["coarse_matching"]["dual_softmax"]["temperature"] = mc.temperature - 1e-4  # the reference adds 1e-4
+    names, n = layers(config.fine)
+    cfg["loftr_fine"].update(window_size=config.fine_window_size, d_model=config.fine.d_model,
+                             nhead=config.fine.nhead, layer_names=names, layer_iter_n=n,
+                             attention=config.fine.attention)
+    back = matcher_config_from_reference(cfg, max_matches=mc.max_matches)
+    if back != config:
+        raise ValueError(f"the reference cannot express this matcher config: {config} (back: {back})")
+    return cfg
+
+
 def _install_import_shims() -> None:
     """Provide stand-ins for imports the reference model code names but does not need at inference."""
     try:

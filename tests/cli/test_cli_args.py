@@ -198,6 +198,7 @@ def _bad_inputs(tmp: Path) -> list[tuple[list[str], int, str]]:
         (["demo", "--weights", str(tmp / "none"), "--out", str(tmp / "d")], 1, "no such checkpoint folder"),
         (["convert", "--input", "/nonexistent", "--output", str(tmp / "o")], 1, "/nonexistent: no such file"),
         (["bench", "nets", "--models", "matcher"], 2, "needs --reference-repo"),
+        (["bench", "pose", "--model", str(tmp)], 2, "needs --reference-repo, --model and --sequence"),
         (["bench", "nets", "--reference-repo", str(tmp)], 1, "not a OnePose_Plus_Plus checkout"),
         (["bench", "nets", "--max-matches", "-3"], 2, "--max-matches must be"),
         (["train", "nosuch"], 2, "unknown network 'nosuch'"),

@@ -6,6 +6,7 @@ it is skipped where none is present. The cases need the parity extra (torch, kor
 """
 
 import copy
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -127,3 +128,48 @@ def test_cli_refuses_bad_arguments(tmp_path, capsys):
     assert "not a OnePose_Plus_Plus checkout" in capsys.readouterr().err
     assert main(["bench", "nets", "--max-matches", "-3"]) == 2
     assert main(["bench", "nets", "--max-matches", "many"]) == 2  # not a number: tyro's parse error
+
+
+def test_reference_matcher_config_round_trips():
+    from onepose_jax.eval.reference_torch import reference_matcher_config
+    from onepose_jax.nets.configs import MATCHER_TINY, matcher_config_from_reference
+
+    for cfg in (MATCHER, MATCHER_TINY):
+        assert matcher_config_from_reference(reference_matcher_config(cfg)) == cfg
+    odd = dataclasses.replace(MATCHER_TINY, coarse=dataclasses.replace(MATCHER_TINY.coarse, layer_names=("cross", "self")))
+    assert reference_matcher_config(odd)["loftr_coarse"]["layer_iter_n"] == 1
+
+
+@pytest.mark.skipif(not (REFERENCE_REPO / "src").is_dir(), reason=f"no OnePose_Plus_Plus checkout at {REFERENCE_REPO}")
+def test_pose_bench_runs_our_weights_in_the_reference_with_the_same_matches(tmp_path):
+    """`onepose bench pose`: a (random) tiny matcher's weights in the reference model give the same matches and
+    the same PnP pose as ours on a rendered query frame and a made-up object model."""
+    from types import SimpleNamespace
+
+    from onepose_jax.data.synth import PRESETS, load_bundled, render_capture
+    from onepose_jax.eval.bench_pose import bench_pose, markdown_summary
+    from onepose_jax.nets.configs import MATCHER_TINY
+    from onepose_jax.nets.matcher import OnePosePlusMatcher
+
+    spec = next(o.spec for o in load_bundled().objects if o.spec.name == "cereal")
+    cfg = dataclasses.replace(PRESETS["tiny"], frames=2, test_frames=2, crop_size=128, full_size=(160, 128))
+    render_capture(spec, tmp_path / "cap", seed=2, config=cfg)
+    rng = np.random.default_rng(0)
+    n = 300
+    model = SimpleNamespace(points=rng.uniform(-0.05, 0.05, (n, 3)), num_points=n,
+                            desc_coarse=rng.standard_normal((n, 96)), desc_fine=rng.standard_normal((n, 32)))
+    net = OnePosePlusMatcher(dataclasses.replace(MATCHER_TINY, match_coarse=dataclasses.replace(
+        MATCHER_TINY.match_coarse, thr=0.0)), rngs=nnx.Rngs(0))
+    net.eval()
+    out = bench_pose(REFERENCE_REPO, net, model, tmp_path / "cap" / "cereal-2", frames=1, size=128,
+                     settings=BenchSettings(repeats=1, warmup=0, stages=True), log=lambda s: None)
+    [row] = out["frames"]
+    a = row["agreement"]
+    assert a["matches_torch"] > 0 and a["same_match_set"] and a["kpts_max_diff_px"] < 1e-2, a
+    assert row["pnp_status"]["ours"] == row["pnp_status"]["torch"]
+    if row["pose_diff"] is not None:
+        assert row["pose_diff"]["R_deg"] < 0.1 and row["pose_diff"]["t_m"] < 1e-3
+    s = out["summary"]
+    assert s["frame_ours_s"] == pytest.approx(s["matcher_ours_s"] + s["pnp_ours_s"])
+    assert set(s["stages_ours"]) >= {"backbone", "total"} and s["stages_torch"]["backbone"] > 0
+    assert "matcher + PnP" in markdown_summary(out)
