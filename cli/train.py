@@ -53,6 +53,9 @@ def arg_classes():
 
         preset: Literal["matcher_tiny", "matcher"] = "matcher_tiny"
         """network size (nets.configs.PRESETS)"""
+        init: str | None = None
+        """saved matcher folder to start every parameter from (not on resume; --task.init-backbone is then
+        ignored)"""
         task: MatcherTaskConfig = MatcherTaskConfig()
         train: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = MATCHER_TINY_TRAIN
 
@@ -80,7 +83,6 @@ def _preset(name: str):
 
 def _build_loftr(args):
     from flax import nnx
-    from onepose_jax.nets.checkpoint import load_model
     from onepose_jax.nets.loftr import LoFTR
     from onepose_jax.ops.files import encode_config
     from onepose_jax.train.loftr_task import (
@@ -93,11 +95,7 @@ def _build_loftr(args):
 
     config = _preset(args.preset)
     data = make_loftr_data(args.task)  # reads and checks every capture: bad input fails before any compile
-    init = None
-    if args.init is not None:
-        init, init_cfg = load_model(args.init)
-        if init_cfg != config:
-            raise ValueError(f"--init {args.init} holds a different LoFTR config than --preset {args.preset}")
+    init = _load_init(args.init, config, args.preset, "LoFTR")
     model = LoFTR(config, rngs=nnx.Rngs(args.train.seed))
     if init is not None:
         nnx.update(model, nnx.state(init, nnx.Any(nnx.Param, nnx.BatchStat)))
@@ -114,6 +112,18 @@ def _build_loftr(args):
     extra = {"network": "loftr", "preset": args.preset, "model_config": encode_config(config),
              "task": encode_config(args.task), "init": args.init}
     return model, task, cfg, extra
+
+
+def _load_init(path: str | None, config, preset: str, what: str):
+    """The saved model `--init` names (None without one), checked to have the preset's config."""
+    if path is None:
+        return None
+    from onepose_jax.nets.checkpoint import load_model
+
+    init, init_cfg = load_model(path)
+    if init_cfg != config:
+        raise ValueError(f"--init {path} holds a different {what} config than --preset {preset}")
+    return init
 
 
 def _build_matcher(args):
@@ -137,10 +147,13 @@ def _build_matcher(args):
         raise UsageError("onepose train matcher needs --task.captures (rendered object folders)")
     for capture in (*args.task.captures, *args.task.val_captures):
         RenderedViews(read_object(capture).sequence_dirs)
+    init = _load_init(args.init, config, args.preset, "matcher")
     loftr = load_feature_loftr(args.task.loftr, args.task.loftr_preset, args.train.seed)
     data = make_matcher_data(args.task, loftr)
     model = OnePosePlusMatcher(config, rngs=nnx.Rngs(args.train.seed))
-    if args.task.init_backbone:
+    if init is not None:  # every parameter from a trained matcher (e.g. to go on with more data)
+        nnx.update(model, nnx.state(init, nnx.Any(nnx.Param, nnx.BatchStat)))
+    elif args.task.init_backbone:
         init_backbone_from(model, loftr)  # OnePose++ starts its backbone from the SfM LoFTR (SPEC 3)
     validate, cfg = None, args.train
     if args.task.val_captures and cfg.val_every:
@@ -149,7 +162,7 @@ def _build_matcher(args):
         cfg = dataclasses.replace(cfg, val_every=0, best_metric=None)
     task = Task(make_matcher_loss(args.task), data, validate)
     extra = {"network": "matcher", "preset": args.preset, "model_config": encode_config(config),
-             "task": encode_config(args.task)}
+             "task": encode_config(args.task), "init": args.init}
     return model, task, cfg, extra
 
 

@@ -286,6 +286,29 @@ def test_matcher_loss_falls_on_a_fixed_batch(capture, tmp_path):
 
 
 @pytest.mark.slow
+def test_init_loads_every_parameter_of_a_saved_matcher_of_the_preset(tmp_path):
+    from onepose_jax.cli.train import _load_init
+    from onepose_jax.nets.checkpoint import save_model
+    from onepose_jax.nets.configs import MATCHER
+
+    saved = OnePosePlusMatcher(MATCHER_TINY, rngs=nnx.Rngs(5))
+    save_model(tmp_path / "m", saved, MATCHER_TINY)
+    init = _load_init(str(tmp_path / "m"), MATCHER_TINY, "matcher_tiny", "matcher")
+    fresh = OnePosePlusMatcher(MATCHER_TINY, rngs=nnx.Rngs(0))
+    nnx.update(fresh, nnx.state(init, nnx.Any(nnx.Param, nnx.BatchStat)))
+    for a, b in zip(jax_leaves(nnx.state(fresh, nnx.Param)), jax_leaves(nnx.state(saved, nnx.Param)), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert _load_init(None, MATCHER_TINY, "matcher_tiny", "matcher") is None
+    with pytest.raises(ValueError, match="different matcher config than --preset matcher"):
+        _load_init(str(tmp_path / "m"), MATCHER, "matcher", "matcher")
+
+
+def jax_leaves(tree):
+    import jax
+
+    return jax.tree_util.tree_leaves(tree)
+
+
 def test_cli_trains_the_matcher(capture, saved_model, tmp_path, capsys):
     from onepose_jax.cli.train import run
 
@@ -307,6 +330,13 @@ def test_cli_trains_the_matcher(capture, saved_model, tmp_path, capsys):
     assert 0.0 <= v["val/val_precision"] <= 1.0 and v["val/val_matches_per_frame"] >= v["val/val_correct_per_frame"]
     assert v[f"val/val_correct_per_frame/{capture.name}"] == v["val/val_correct_per_frame"]
     assert run(["export", "--workdir", str(work), "--out", str(tmp_path / "best")]) == 0
+    # a new run started from the exported matcher (--init): it records where it started
+    more = tmp_path / "more"
+    assert run(["matcher", "--workdir", str(more), "--init", str(tmp_path / "best"), "--task.captures", str(capture),
+                "--task.loftr", "random", "--task.size", str(S), "--task.grid-stride", "8", "--task.max-points", "128",
+                "--task.num-fine", "8", "--batch-size", "2", "--max-steps", "1", "--log-every", "1",
+                "--no-tensorboard", "--no-async-checkpointing"]) == 0
+    assert json.loads((more / "config.json").read_text())["extra"]["init"] == str(tmp_path / "best")
     # the exported matcher through `onepose evaluate-matcher` (the held-out figures' command)
     from onepose_jax.cli.main import main
 
