@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 from onepose_jax.cli.main import main
+from onepose_jax.data.onepose import read_box
 from onepose_jax.sfm.object_model import ObjectModel
 
 ARGS = ["--down-ratio", "1", "--covis-num", "3", "--every-neighbour", "--no-progress"]
@@ -69,6 +70,54 @@ def test_reconstruct_writes_a_model_on_the_surface(reconstructed, small_capture)
     d = _surface_distance(model.points, small_capture)
     assert np.median(d) < 0.006 and np.mean(d < 0.02) > 0.9, (np.median(d), np.mean(d < 0.02))
 
+
+
+def _as_arkit_capture(seq, folder):
+    """A rendered sequence written as a raw ARKit capture (frames/, ARposes.txt, Box.txt, intrinsics.txt), the
+    world frame being the object frame: what the OnePose capture app records, here with exact poses."""
+    import shutil
+
+    from scipy.spatial.transform import Rotation
+
+    folder.mkdir(parents=True)
+    K = seq.K_full[0]
+    (folder / "intrinsics.txt").write_text(f"fx: {K[0, 0]}\nfy: {K[1, 1]}\ncx: {K[0, 2]}\ncy: {K[1, 2]}\n")
+    corners = read_box(seq.path.parent)
+    extents = corners.max(0) - corners.min(0)
+    (folder / "Box.txt").write_text(
+        "bbox_position_x,bbox_position_y,bbox_position_z,bbox_extent_x,bbox_extent_y,bbox_extent_z,"
+        "bbox_orientation_w,bbox_orientation_x,bbox_orientation_y,bbox_orientation_z\n"
+        + ",".join(repr(float(v)) for v in [0, 0, 0, *extents, 1, 0, 0, 0]) + "\n")
+    lines = ["# timestamp, tx, ty, tz, qw, qx, qy, qz"]
+    (folder / "frames").mkdir()
+    for k, (T, image) in enumerate(zip(seq.T_cam_obj, seq.full_image_paths, strict=True)):
+        T_wc = np.linalg.inv(T)
+        x, y, z, w = Rotation.from_matrix(T_wc[:3, :3] @ np.diag([1.0, -1.0, -1.0])).as_quat()  # ARKit camera axes
+        lines.append(", ".join(repr(float(v)) for v in [0.1 * k, *T_wc[:3, 3], w, x, y, z]))
+        shutil.copy(image, folder / "frames" / f"{k}.png")
+    (folder / "ARposes.txt").write_text("\n".join(lines) + "\n")
+
+
+def test_an_imported_arkit_capture_reconstructs_onto_the_surface(small_capture, tmp_path):
+    """The reference's input path for a user's phone capture: ARKit's raw files imported (`data.arkit`), then
+    `onepose reconstruct`: the poses come back to the rendered ones and the points lie on the true surface."""
+    from onepose_jax.data.arkit import import_arkit
+    from onepose_jax.data.onepose import read_object
+
+    seq = read_object(small_capture).sequence(0)
+    _as_arkit_capture(seq, tmp_path / "raw" / "cereal-annotate")
+    obj = tmp_path / "0002-cereal"
+    imported = import_arkit(tmp_path / "raw" / "cereal-annotate", obj / "cereal-1", frames=tmp_path / "raw" /
+                            "cereal-annotate" / "frames", crop_size=128)
+    assert imported.names == seq.names
+    np.testing.assert_allclose(imported.T_cam_obj, seq.T_cam_obj, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(read_box(obj), read_box(small_capture), rtol=0, atol=1e-12)
+    out = tmp_path / "model"
+    assert main(["reconstruct", str(obj), "--out", str(out), *ARGS]) == 0
+    model = ObjectModel.load(out / "object_model")
+    d = _surface_distance(model.points, small_capture)
+    assert model.num_points > 20 and np.median(d) < 0.006 and np.mean(d < 0.02) > 0.9, (model.num_points,
+                                                                                      np.median(d))
 
 
 def test_resized_crops_give_observations_in_the_crop_pixels(small_capture, tmp_path):
