@@ -62,6 +62,12 @@ def one_line(panel: str, prog: str) -> str:
     return f"{body} (see {prog} --help)" if body else ""
 
 
+def check_side(size: int, flag: str = "--size") -> None:
+    """A crop side the networks take: a multiple of 8 (their coarse grid) and at least 64."""
+    if size % 8 or size < 64:
+        raise UsageError(f"{flag} must be a multiple of 8 and >= 64, got {size}")
+
+
 def check_weights(path: Path | None) -> None:
     """Fail fast (before rendering or importing JAX) when a `--weights` folder does not exist."""
     if path is not None and not path.is_dir():

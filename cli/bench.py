@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from onepose_jax.cli._args import UsageError, parse
+from onepose_jax.cli._args import UsageError, check_side, parse
 from tyro.conf import Positional
 
 COMMAND = "bench"
@@ -123,8 +123,9 @@ def _run_pose(args: BenchArgs, argv: list[str]) -> int:
     if not (args.reference_repo / "src" / "models" / "OnePosePlus").is_dir():
         raise NotADirectoryError(f"{args.reference_repo} is not a OnePose_Plus_Plus checkout "
                                  "(src/models/OnePosePlus is missing)")
-    if args.frames < 1 or args.size % 8 or args.size < 64:
-        raise UsageError(f"--frames must be >= 1 and --size a multiple of 8 >= 64, got {args.frames}, {args.size}")
+    if args.frames < 1:
+        raise UsageError(f"--frames must be >= 1, got {args.frames}")
+    check_side(args.size)
     from onepose_jax.eval.bench import pin_threads
 
     threads = pin_threads(args.threads)  # before jax starts its CPU backend

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from onepose_jax.cli._args import UsageError, check_weights, parse
+from onepose_jax.cli._args import UsageError, check_side, check_weights, parse
 
 COMMAND = "demo"
 HELP = "render a held-out object, reconstruct it, estimate its poses in a test sequence (ours and SIFT)"
@@ -71,8 +71,7 @@ def _pick_object(name: str):
 
 def run(argv: list[str]) -> int:
     args = parse_args(argv)
-    if args.size % 8 or args.size < 64:
-        raise UsageError(f"--size must be a multiple of 8 and >= 64, got {args.size}")
+    check_side(args.size)
     check_weights(args.weights)
     check_weights(args.loftr_weights)
     bundled, obj = _pick_object(args.object)

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from onepose_jax.cli._args import UsageError, check_weights, parse
+from onepose_jax.cli._args import UsageError, check_side, check_weights, parse
 from tyro.conf import Positional
 
 COMMAND = "estimate"
@@ -61,8 +61,7 @@ def run(argv: list[str]) -> int:
     args = parse_args(argv)
     if not args.sequences:
         raise UsageError("name at least one query sequence folder")
-    if args.size % 8 or args.size < 64:
-        raise UsageError(f"--size must be a multiple of 8 and >= 64, got {args.size}")
+    check_side(args.size)
     if args.batch < 1:
         raise UsageError(f"--batch must be >= 1, got {args.batch}")
     check_weights(args.weights)
@@ -95,7 +94,7 @@ def run(argv: list[str]) -> int:
         detector = Detector(loftr, reference_views(model, DetectConfig().references))
     summaries = estimate_methods(methods, list(args.sequences), args.out, config, pictures=not args.no_pictures,
                                  detector=detector)
-    for method, summary in summaries.items():
+    for method, (summary, _) in summaries.items():
         print(f"{method}:\n{format_table(summary)}")
     print(f"wrote {args.out}")
     return 0

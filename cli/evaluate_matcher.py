@@ -10,7 +10,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from onepose_jax.cli._args import UsageError, check_weights, parse
+from onepose_jax.cli._args import UsageError, check_side, check_weights, parse
 from tyro.conf import Positional
 
 COMMAND = "evaluate-matcher"
@@ -51,8 +51,7 @@ def run(argv: list[str]) -> int:
     if len(args.models) != len(args.captures):
         raise UsageError(f"--models names {len(args.models)} object models for {len(args.captures)} captures: "
                          "give one per capture, in the same order")
-    if args.size % 8 or args.size < 64:
-        raise UsageError(f"--size must be a multiple of 8 and >= 64, got {args.size}")
+    check_side(args.size)
     check_weights(args.weights)
     for m in args.models:
         if not m.is_dir():

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from onepose_jax.cli._args import UsageError, check_weights, parse
+from onepose_jax.cli._args import check_side, check_weights, parse
 from tyro.conf import Positional
 
 COMMAND = "evaluate-poses"
@@ -55,8 +55,7 @@ def parse_args(argv: list[str]) -> EvaluatePosesArgs:
 
 def run(argv: list[str]) -> int:
     args = parse_args(argv)
-    if args.size % 8 or args.size < 64:
-        raise UsageError(f"--size must be a multiple of 8 and >= 64, got {args.size}")
+    check_side(args.size)
     check_weights(args.weights)
     check_weights(args.loftr_weights)
     for c in args.captures:

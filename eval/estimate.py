@@ -329,7 +329,8 @@ def estimate_methods(methods: dict[str, Any], sequences: list[Path], out: str | 
     k cm - k deg success rate (mean over objects) against k. With `config.crop == "detect"`, `detector` (an
     `eval.detect.Detector` of the model's reference views) finds the object in each sequence's full frames.
     A sequence without true poses (no `poses_ba/`) gets its estimates written but is not scored. Returns
-    {method: eval.report.Summary} (methods with no scored frame are left out).
+    {method: (eval.report.Summary, its scored eval.report.FrameResults)} (methods with no scored frame are
+    left out).
     """
     from onepose_jax.data.onepose import read_sequence
     from onepose_jax.eval import pictures as P
@@ -372,7 +373,7 @@ def estimate_methods(methods: dict[str, Any], sequences: list[Path], out: str | 
         log(f"{method}: {solved} of {total} frames solved")
         if not frames:
             continue
-        summaries[method] = write_report(folder, frames)
+        summaries[method] = (write_report(folder, frames), frames)
         if pictures:
             P.write_summary_sheets(folder / "pictures", frames, load_image=lambda fr: _crop(fr)[0],
                                    intrinsics=lambda fr: _crop(fr)[1], corners=corners)

@@ -42,7 +42,7 @@ def run_pose_eval(captures: Sequence[str | Path], out: str | Path, matcher, loft
     from onepose_jax.data.onepose import read_object
     from onepose_jax.eval import pictures as P
     from onepose_jax.eval.match_2d3d import matcher_2d3d
-    from onepose_jax.eval.report import read_json, write_report
+    from onepose_jax.eval.report import write_report
     from onepose_jax.sfm.reconstruct import ReconstructConfig, reconstruct
 
     if not captures:
@@ -74,13 +74,12 @@ def run_pose_eval(captures: Sequence[str | Path], out: str | Path, matcher, loft
             dcfg = detector_config or DetectConfig()
             detector = Detector(loftr, reference_views(model, dcfg.references), dcfg)
         t0 = time.perf_counter()
-        estimate_methods(methods, [seqs[-1]], out / "estimate" / cap.name, config, detector=detector,
-                         log=lambda line, name=cap.name: log(f"{name}: {line}"))
+        scored = estimate_methods(methods, [seqs[-1]], out / "estimate" / cap.name, config, detector=detector,
+                                  log=lambda line, name=cap.name: log(f"{name}: {line}"))
         result.seconds[cap.name] = {"reconstruct": t_sfm, "estimate": time.perf_counter() - t0}
         result.points[cap.name] = model.num_points
-        for method in methods:
-            folder = out / "estimate" / cap.name / (method if len(methods) > 1 else "")
-            frames.setdefault(method, []).extend(read_json(folder / "results.json"))
+        for method, (_, frs) in scored.items():
+            frames.setdefault(method, []).extend(frs)
     curves = {}
     for method, frs in frames.items():
         result.summaries[method] = write_report(out / method, frs)

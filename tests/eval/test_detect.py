@@ -2,23 +2,11 @@
 frame where it was pasted by a known affine map; the tracked box is the true box under the true pose; the
 detect-and-track loop reads full frames only and gives back the true poses with exact matches."""
 
-import dataclasses
 
 import numpy as np
 import pytest
 from onepose_jax.eval.detect import DetectConfig, Detector, track_box
 from onepose_jax.eval.estimate import EstimateConfig, estimate_sequence_detect
-
-
-@pytest.fixture(scope="module")
-def capture(tmp_path_factory):
-    from onepose_jax.data.synth import PRESETS, load_bundled, render_capture
-
-    spec = next(o.spec for o in load_bundled().objects if o.spec.name == "cereal")
-    cfg = dataclasses.replace(PRESETS["tiny"], frames=6, test_frames=3, crop_size=128, full_size=(160, 128))
-    out = tmp_path_factory.mktemp("det") / "0002-cereal-textured"
-    render_capture(spec, out, seed=2, config=cfg)
-    return out
 
 
 def _test_sequence(capture):

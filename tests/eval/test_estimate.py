@@ -2,23 +2,11 @@
 sequence come back (so the crops' K, PnP, the refinement, the pose files and the scoring fit together);
 failures are recorded; the command writes and scores poses with a matcher checkpoint and the SIFT baseline."""
 
-import dataclasses
 import json
 
 import numpy as np
 import pytest
 from onepose_jax.eval.estimate import EstimateConfig, estimate_sequence, frame_results, write_estimates
-
-
-@pytest.fixture(scope="module")
-def capture(tmp_path_factory):
-    from onepose_jax.data.synth import PRESETS, load_bundled, render_capture
-
-    spec = next(o.spec for o in load_bundled().objects if o.spec.name == "cereal")
-    cfg = dataclasses.replace(PRESETS["tiny"], frames=6, test_frames=3, crop_size=128, full_size=(160, 128))
-    out = tmp_path_factory.mktemp("est") / "0002-cereal-textured"
-    render_capture(spec, out, seed=2, config=cfg)
-    return out
 
 
 def _exact_matcher(seq_dir, size, noise=0.0):
