@@ -1,5 +1,6 @@
-"""`onepose bench nets|pose`: time our jitted networks (nets) or the matcher plus PnP per frame with trained weights
-(pose) against the torch reference, side by side in one process.
+"""`onepose bench nets|pose|sfm`: time our jitted networks (nets), the matcher plus PnP per frame with trained
+weights (pose) or the SfM's stages on a finished reconstruction (sfm) against the torch reference, side by side in
+one process.
 
 Pins the CPU affinity and torch's thread count before jax starts (XLA sizes its CPU thread pool from the
 affinity), runs the cases of `onepose_jax.eval.bench`, prints one block per case and a markdown table, and
@@ -15,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from onepose_jax.cli._args import UsageError, check_side, parse
+from onepose_jax.cli._args import UsageError, check_side, check_weights, parse
 from tyro.conf import Positional
 
 COMMAND = "bench"
@@ -27,16 +28,17 @@ class BenchArgs:
     """Side-by-side speed benchmark of our jitted networks and the torch reference (same weights, inputs and
     threads, interleaved runs; docs/benchmarks.md)."""
 
-    what: Positional[Literal["nets", "pose"]]
+    what: Positional[Literal["nets", "pose", "sfm"]]
     """what to benchmark: nets = the matcher and LoFTR networks (random weights, synthetic inputs); pose = the
     matcher plus PnP per frame with trained weights on an object model's query frames (needs --model and
-    --sequence)"""
+    --sequence); sfm = the SfM's coarse matching, fine matching and depth solve on a finished `onepose
+    reconstruct` folder (needs --model; the reference checkout needs its submodules/LoFTR)"""
     reference_repo: Path | None = None
     """checkout of zju3dv/OnePose_Plus_Plus (model code) for the matcher's reference"""
     threads: int | None = None
     """CPU threads for both sides (None: every CPU this process may use)"""
-    repeats: int = 5
-    """timed runs per side (median reported)"""
+    repeats: int | None = None
+    """timed runs per side (median reported; None: 5, and 1 for sfm, whose rounds are whole stages)"""
     warmup: int = 1
     """untimed runs per side before timing"""
     points: tuple[int, ...] = (2000, 15000)
@@ -56,7 +58,8 @@ class BenchArgs:
     json: Path | None = None
     """write the results here as JSON"""
     model: Path | None = None
-    """pose: object model folder (`onepose reconstruct`'s <out> or <out>/object_model)"""
+    """pose: object model folder (`onepose reconstruct`'s <out> or <out>/object_model); sfm: `onepose
+    reconstruct`'s <out> (its report.json and stages/)"""
     sequence: Path | None = None
     """pose: query sequence folder (its gt-box `color/` crops)"""
     weights: Path | None = None
@@ -65,6 +68,12 @@ class BenchArgs:
     """pose: evenly spaced query frames"""
     size: int = 256
     """pose: side of the query crops"""
+    capture: Path | None = None
+    """sfm: the captured object folder (None: the one the run's report.json names)"""
+    pairs: int | None = None
+    """sfm: coarse-match only the first this many of the run's pairs (None: all)"""
+    loftr_weights: Path | None = None
+    """sfm: LoFTR checkpoint folder, the one the reconstruction used (None: the shipped loftr_sfm_tiny)"""
 
 
 def parse_args(argv: list[str]) -> BenchArgs:
@@ -79,17 +88,20 @@ def _write_json(path: Path, payload: dict) -> None:
 
 def run(argv: list[str]) -> int:
     args = parse_args(argv)
+    if args.repeats is not None and args.repeats < 1:
+        raise UsageError(f"--repeats must be >= 1, got {args.repeats}")
     if args.what == "pose":
         return _run_pose(args, argv)
+    if args.what == "sfm":
+        return _run_sfm(args, argv)
     if isinstance(args.max_matches, int) and args.max_matches <= 0:
         raise UsageError(f"--max-matches must be auto, default or a positive number, got {args.max_matches}")
     if not args.models or not args.points or not args.thresholds:
         raise UsageError("--models, --points and --thresholds need at least one value each")
     if "matcher" in args.models and args.reference_repo is None:
         raise UsageError("the matcher benchmark needs --reference-repo (or pass --models loftr)")
-    if args.reference_repo is not None and not (args.reference_repo / "src" / "models" / "OnePosePlus").is_dir():
-        raise NotADirectoryError(f"{args.reference_repo} is not a OnePose_Plus_Plus checkout "
-                                 "(src/models/OnePosePlus is missing)")
+    if args.reference_repo is not None:
+        _check_reference(args.reference_repo)
     try:
         import kornia  # noqa: F401
         import torch  # noqa: F401
@@ -101,7 +113,7 @@ def run(argv: list[str]) -> int:
     threads = pin_threads(args.threads)  # before jax starts its CPU backend
     from onepose_jax.eval.bench import BenchSettings, markdown_table, run_benchmarks
 
-    settings = BenchSettings(repeats=args.repeats, warmup=args.warmup, points=args.points,
+    settings = BenchSettings(repeats=args.repeats or 5, warmup=args.warmup, points=args.points,
                              thresholds=args.thresholds, dtype=args.dtype, precision=args.precision,
                              max_matches=None if args.max_matches == "default" else args.max_matches,
                              models=args.models, stages=not args.no_stages)
@@ -117,12 +129,39 @@ def run(argv: list[str]) -> int:
     return 0
 
 
+def _check_reference(repo: Path) -> None:
+    if not (repo / "src" / "models" / "OnePosePlus").is_dir():
+        raise NotADirectoryError(f"{repo} is not a OnePose_Plus_Plus checkout (src/models/OnePosePlus is missing)")
+
+
+def _run_sfm(args: BenchArgs, argv: list[str]) -> int:
+    if args.reference_repo is None or args.model is None:
+        raise UsageError("bench sfm needs --reference-repo and --model")
+    _check_reference(args.reference_repo)
+    if args.pairs is not None and args.pairs < 1:
+        raise UsageError(f"--pairs must be >= 1, got {args.pairs}")
+    check_weights(args.loftr_weights)
+    from onepose_jax.eval.bench import pin_threads
+
+    threads = pin_threads(args.threads)  # before jax starts its CPU backend
+    from onepose_jax.eval.bench_sfm import bench_sfm, markdown_summary
+    from onepose_jax.eval.match_eval import load_loftr_model
+
+    loftr, _ = load_loftr_model(args.loftr_weights)
+    out = bench_sfm(args.reference_repo, loftr, args.model, capture=args.capture, max_pairs=args.pairs,
+                    repeats=args.repeats or 1, warmup=args.warmup, log=lambda s: print(s, flush=True))
+    out.update(threads=threads, command=shlex.join(["onepose", "bench", *argv]))
+    print(markdown_summary(out))
+    if args.json is not None:
+        _write_json(args.json, out)
+        print(f"wrote {args.json}")
+    return 0
+
+
 def _run_pose(args: BenchArgs, argv: list[str]) -> int:
     if args.reference_repo is None or args.model is None or args.sequence is None:
         raise UsageError("bench pose needs --reference-repo, --model and --sequence")
-    if not (args.reference_repo / "src" / "models" / "OnePosePlus").is_dir():
-        raise NotADirectoryError(f"{args.reference_repo} is not a OnePose_Plus_Plus checkout "
-                                 "(src/models/OnePosePlus is missing)")
+    _check_reference(args.reference_repo)
     if args.frames < 1:
         raise UsageError(f"--frames must be >= 1, got {args.frames}")
     check_side(args.size)
@@ -137,7 +176,7 @@ def _run_pose(args: BenchArgs, argv: list[str]) -> int:
     model_dir = args.model / "object_model" if (args.model / "object_model").is_dir() else args.model
     model = ObjectModel.load(model_dir)
     net = load_matcher_weights(args.weights)
-    settings = BenchSettings(repeats=args.repeats, warmup=args.warmup, dtype=args.dtype, precision=args.precision,
+    settings = BenchSettings(repeats=args.repeats or 5, warmup=args.warmup, dtype=args.dtype, precision=args.precision,
                              max_matches=None if args.max_matches == "default" else args.max_matches,
                              stages=not args.no_stages)
     out = bench_pose(args.reference_repo, net, model, args.sequence, frames=args.frames, size=args.size,

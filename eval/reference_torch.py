@@ -1,11 +1,15 @@
 """Build the torch reference models beside ours, for side-by-side benchmarks and end-to-end parity.
 
-Two references:
+Three references:
 - the OnePose++ 2D-3D matcher (`OnePosePlus_model`) from a checkout of zju3dv/OnePose_Plus_Plus that the user
   gives (`--reference-repo`); we import its model code unmodified, with stand-ins for three imports the model
   never uses at inference (loguru's logger, timm's model registry decorator, the pytorch-lightning profiler, and kornia's
   old `create_meshgrid` location, which kornia >= 0.8 moved);
-- LoFTR from kornia (`kornia.feature.LoFTR`), which has the official state_dict layout (SPEC 8).
+- LoFTR from kornia (`kornia.feature.LoFTR`), which has the official state_dict layout (SPEC 8);
+- the keypoint-free SfM's own pieces from the same checkout (`onepose bench sfm`): its `LoFTR_for_OnePose_Plus`
+  in coarse-only and refine modes (which imports zju3dv/LoFTR from the checkout's `submodules/LoFTR/src`, as the
+  reference does; yacs builds its config, replaced here by a dict when absent) and its first-order depth
+  optimiser (`FirstOrderSolve` on `depth_residual`; pytorch3d's two SO(3) maps replaced by Rodrigues' formulas).
 torch and kornia are the optional `parity` extra; nothing here is imported by the library itself.
 """
 
@@ -18,6 +22,8 @@ import logging
 import sys
 import types
 from pathlib import Path
+
+import numpy as np
 
 # The reference's default inference config (SPEC 1.1, configs/experiment/inference_onepose.yaml: model.OnePosePlus).
 ONEPOSE_DEFAULT_CONFIG = {
@@ -163,3 +169,134 @@ def load_kornia_loftr(config: dict):
     from kornia.feature import LoFTR
 
     return LoFTR(pretrained=None, config=config).eval()
+
+
+# ------------------------------------------------------------------------------------------------ SfM pieces
+
+
+def _bare_packages(repo: Path, names: tuple[str, ...]) -> None:
+    """Register the reference's packages without running their `__init__` (which imports the whole GPU pipeline)."""
+    for pkg in names:
+        if pkg not in sys.modules:
+            mod = types.ModuleType(pkg)
+            mod.__path__ = [str(repo / pkg.replace(".", "/"))]
+            sys.modules[pkg] = mod
+
+
+def _install_sfm_shims() -> None:
+    """yacs (config nodes: a dict with attribute writes) and pytorch3d's SO(3) maps, where they are absent."""
+    try:
+        importlib.import_module("yacs.config")
+    except ImportError:
+        class CfgNode(dict):
+            def __setattr__(self, key, value):
+                self[key] = value
+
+            def __getattr__(self, key):
+                try:
+                    return self[key]
+                except KeyError:
+                    raise AttributeError(key) from None
+
+        yacs, config = types.ModuleType("yacs"), types.ModuleType("yacs.config")
+        config.CfgNode = CfgNode
+        yacs.config = config
+        sys.modules.update({"yacs": yacs, "yacs.config": config})
+    try:
+        importlib.import_module("pytorch3d.transforms")
+    except ImportError:
+        import torch
+
+        def exp_map(w):  # [N, 3] axis-angle -> [N, 3, 3]
+            theta = w.norm(dim=-1, keepdim=True).clamp_min(1e-12)[..., None]
+            k = w / theta[..., 0]
+            zero = torch.zeros_like(k[:, 0])
+            kx = torch.stack([zero, -k[:, 2], k[:, 1], k[:, 2], zero, -k[:, 0], -k[:, 1], k[:, 0], zero], -1).view(-1, 3, 3)
+            eye = torch.eye(3, dtype=w.dtype).expand_as(kx)
+            return eye + torch.sin(theta) * kx + (1 - torch.cos(theta)) * kx @ kx
+
+        def log_map(R):  # [N, 3, 3] -> [N, 3] (angles below pi)
+            cos = ((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
+            theta = torch.acos(cos)
+            v = torch.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], -1)
+            scale = torch.where(theta > 1e-8, theta / (2 * torch.sin(theta).clamp_min(1e-12)), 0.5 + theta ** 2 / 12)
+            return v * scale[:, None]
+
+        p3d, transforms = types.ModuleType("pytorch3d"), types.ModuleType("pytorch3d.transforms")
+        transforms.so3_exponential_map = exp_map
+        transforms.so3_exp_map = exp_map
+        transforms.so3_log_map = log_map
+        p3d.transforms = transforms
+        sys.modules.update({"pytorch3d": p3d, "pytorch3d.transforms": transforms})
+
+
+def reference_sfm_loftr_config(config) -> dict:
+    """The reference SfM LoFTR's lower-cased config dict (`loftr_for_sfm.default_cfg` layout) of a
+    `nets.configs.LoFTRConfig` (the inverse of `nets.configs.loftr_config_from_reference`, checked here)."""
+    from onepose_jax.nets.configs import loftr_config_from_reference
+
+    mc = config.match_coarse
+    cfg = {"backbone_type": "ResNetFPN", "resolution": (8, 2), "fine_window_size": config.fine_window_size,
+           "fine_concat_coarse_feat": config.fine_concat_coarse_feat,
+           "resnetfpn": {"initial_dim": config.backbone.initial_dim, "block_dims": list(config.backbone.block_dims)},
+           "coarse": {"d_model": config.coarse.d_model, "d_ffn": config.coarse.d_model, "nhead": config.coarse.nhead,
+                      "layer_names": list(config.coarse.layer_names), "attention": config.coarse.attention,
+                      "temp_bug_fix": config.temp_bug_fix},
+           "match_coarse": {"thr": mc.thr, "border_rm": mc.border_rm, "match_type": "dual_softmax",
+                            "dsmax_temperature": mc.temperature, "skh_iters": 3, "skh_init_bin_score": 1.0,
+                            "skh_prefilter": True, "train_coarse_percent": 0.4, "train_pad_num_gt_min": 200},
+           "fine": {"d_model": config.fine.d_model, "d_ffn": config.fine.d_model, "nhead": config.fine.nhead,
+                    "layer_names": list(config.fine.layer_names), "attention": config.fine.attention}}
+    back = loftr_config_from_reference(cfg, max_matches=mc.max_matches)
+    if back != config:
+        raise ValueError(f"the reference SfM LoFTR cannot express this config: {config} (back: {back})")
+    return cfg
+
+
+def _sfm_repo(repo: str | Path) -> Path:
+    repo = Path(repo).resolve()
+    need = [repo / "src" / "KeypointFreeSfM" / "loftr_for_sfm" / "loftr.py",
+            repo / "submodules" / "LoFTR" / "src" / "loftr" / "loftr.py"]
+    missing = [str(p) for p in need if not p.is_file()]
+    if missing:
+        raise FileNotFoundError(f"{repo} is not a OnePose_Plus_Plus checkout with its LoFTR submodule "
+                                f"(git submodule update --init): missing {', '.join(missing)}")
+    return repo
+
+
+def load_sfm_loftr_reference(repo: str | Path, loftr, *, fine: bool):
+    """The reference's `LoFTR_for_OnePose_Plus` at the sizes of our `nets.loftr.LoFTR` `loftr`, holding its
+    weights (eval mode): `fine=False` is the coarse-only mode of its coarse matching, `fine=True` the refine
+    mode of its track refinement (given mkpts0_c / mkpts1_c)."""
+    import torch
+    from onepose_jax.nets.convert import to_torch_state_dict
+
+    repo = _sfm_repo(repo)
+    _install_import_shims()
+    _install_sfm_shims()
+    for path in (repo / "submodules" / "LoFTR" / "src", repo):  # the reference appends the former itself
+        if str(path) not in sys.path:
+            sys.path.insert(0, str(path))
+    _bare_packages(repo, ("src", "src.KeypointFreeSfM", "src.KeypointFreeSfM.loftr_for_sfm"))
+    module = importlib.import_module("src.KeypointFreeSfM.loftr_for_sfm.loftr")
+    model = module.LoFTR_for_OnePose_Plus(copy.deepcopy(reference_sfm_loftr_config(loftr.config)),
+                                          enable_fine_matching=fine)
+    sd = {k: torch.from_numpy(np.array(v)) for k, v in to_torch_state_dict(loftr).items()}
+    missing, unexpected = model.load_state_dict(sd, strict=False)
+    if unexpected or missing:
+        raise ValueError(f"our LoFTR's parameters do not fit the reference SfM LoFTR: missing {missing}, "
+                         f"unexpected {unexpected}")
+    return model.eval()
+
+
+def reference_depth_optimiser(repo: str | Path):
+    """(FirstOrderSolve, depth_residual) of the reference's post-optimisation (its CPU path: Adam)."""
+    repo = _sfm_repo(repo)
+    _install_sfm_shims()
+    if str(repo) not in sys.path:
+        sys.path.insert(0, str(repo))
+    _bare_packages(repo, ("src", "src.KeypointFreeSfM", "src.KeypointFreeSfM.post_optimization",
+                          "src.KeypointFreeSfM.post_optimization.optimizer"))
+    solver = importlib.import_module("src.KeypointFreeSfM.post_optimization.optimizer.first_order_solver")
+    residual = importlib.import_module("src.KeypointFreeSfM.post_optimization.optimizer.residual")
+    return solver.FirstOrderSolve, residual.depth_residual

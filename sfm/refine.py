@@ -124,13 +124,23 @@ def refine_depths(points: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray, obs_
     [M, 2]: the fine-matched pixels of the other rows. The starting depth is the COLMAP point's z in the
     reference camera. Tracks whose solve did not converge keep their last iterate (status in the solution).
     """
+    if len(points) == 0:
+        empty = np.zeros(0)
+        return np.zeros((0, 3)), DepthSolution(empty, np.zeros(0, np.int32), empty, empty)
+    tracks = depth_tracks(points, K, T_cam_obj, obs_point, obs_image, obs_xy_ref, target_xy, ref_row)
+    sol = solve_depths(tracks, DepthSolveConfig() if config is None else config)
+    # numpy in, float64 numpy out (`ops.geometry` serves both)
+    return point_on_ray(tracks.ref_xy, tracks.K_ref, tracks.T_ref, sol.depth), sol
+
+
+def depth_tracks(points: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray, obs_point, obs_image, obs_xy_ref: np.ndarray,
+                 target_xy: np.ndarray, ref_row: np.ndarray) -> Tracks:
+    """The depth solve's input (`sfm.depth_solve.Tracks`, float64, one row per point) from the observations
+    (see `refine_depths`)."""
     from onepose_jax.ops.geometry import transform_points
 
     obs_point, obs_image = np.asarray(obs_point, np.int64), np.asarray(obs_image, np.int64)
     n = len(points)
-    if n == 0:
-        empty = np.zeros(0)
-        return np.zeros((0, 3)), DepthSolution(empty, np.zeros(0, np.int32), empty, empty)
     lengths = np.bincount(obs_point, minlength=n)
     j = max(int(lengths.max()) - 1, 1)
     tgt = np.zeros((n, j, 2))
@@ -145,10 +155,7 @@ def refine_depths(points: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray, obs_
         fill[p] += 1
     ref_img = obs_image[ref_row]
     z0 = transform_points(T_cam_obj[ref_img], points[:, None, :])[:, 0, 2]
-    tracks = Tracks(obs_xy_ref[ref_row], K[ref_img], T_cam_obj[ref_img], tgt, Ks, Ts, valid, z0)
-    sol = solve_depths(tracks, DepthSolveConfig() if config is None else config)
-    # numpy in, float64 numpy out (`ops.geometry` serves both)
-    return point_on_ray(tracks.ref_xy, tracks.K_ref, tracks.T_ref, sol.depth), sol
+    return Tracks(obs_xy_ref[ref_row], K[ref_img], T_cam_obj[ref_img], tgt, Ks, Ts, valid, z0)
 
 
 def reproject_observations(points: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray, obs_point, obs_image) -> np.ndarray:

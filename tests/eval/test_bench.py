@@ -173,3 +173,17 @@ def test_pose_bench_runs_our_weights_in_the_reference_with_the_same_matches(tmp_
     assert s["frame_ours_s"] == pytest.approx(s["matcher_ours_s"] + s["pnp_ours_s"])
     assert set(s["stages_ours"]) >= {"backbone", "total"} and s["stages_torch"]["backbone"] > 0
     assert "matcher + PnP" in markdown_summary(out)
+
+
+def test_sfm_bench_names_what_it_needs(tmp_path, capsys):
+    """`onepose bench sfm` without a model folder, with a folder that is no checkout, or on a folder that is no
+    reconstruction: one line each, before any work."""
+    from onepose_jax.cli.main import main
+    from onepose_jax.eval.bench_sfm import load_run
+
+    assert main(["bench", "sfm", "--reference-repo", str(tmp_path)]) == 2
+    assert "bench sfm needs --reference-repo and --model" in capsys.readouterr().err
+    assert main(["bench", "sfm", "--reference-repo", str(tmp_path), "--model", str(tmp_path)]) == 1
+    assert "is not a OnePose_Plus_Plus checkout" in capsys.readouterr().err
+    with pytest.raises(FileNotFoundError, match="report.json is missing"):
+        load_run(tmp_path)

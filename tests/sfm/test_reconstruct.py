@@ -3,7 +3,9 @@ files the docs promise, stages skipped on rerun (a killed run resumes), and bad 
 
 import dataclasses
 import json
+import os
 import shutil
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -314,3 +316,30 @@ def test_2d3d_match_quality_of_a_matcher_and_sift_on_the_test_frames(small_captu
     # threshold 0: the untrained matcher returns its mutual nearest neighbours, some of them
     assert res["objects"]["ours"][name]["matches_per_frame"] > 0
     assert f"| {name} | ours |" in table(res) and "| **textured** | sift |" in table(res)
+
+
+REFERENCE_REPO = Path(os.environ.get("ONEPOSE_REFERENCE_REPO", "/tmp/opp"))
+
+
+@pytest.mark.skipif(not (REFERENCE_REPO / "submodules" / "LoFTR" / "src" / "loftr").is_dir(),
+                    reason=f"no OnePose_Plus_Plus checkout with its LoFTR submodule at {REFERENCE_REPO}")
+def test_sfm_bench_runs_the_reference_stages_on_the_same_inputs(reconstructed, tmp_path, capsys):
+    """`onepose bench sfm`: the reference's SfM LoFTR holding our weights gives our coarse matches on every pair
+    and our refined pixels, and its first-order depth optimiser lowers the same cost as our LM solve."""
+    pytest.importorskip("torch")
+    pytest.importorskip("einops")
+    out = tmp_path / "bench.json"
+    assert main(["bench", "sfm", "--reference-repo", str(REFERENCE_REPO), "--model", str(reconstructed),
+                 "--pairs", "6", "--warmup", "0", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    c, f, d = (res["stages"][k] for k in ("coarse", "fine", "depth"))
+    assert c["agreement"]["pairs"] == 6 and c["agreement"]["pairs_identical"] == 6
+    assert c["agreement"]["matches_common"] == c["agreement"]["matches_torch"] > 0
+    # the same window and expectation on the same maps: float32 round-off of pixel coordinates
+    assert f["observations"] > 0 and f["agreement"]["max_px"] < 1e-3
+    a = d["agreement"]
+    assert a["cost_ours"] < a["cost_start"] and a["cost_torch"] < a["cost_start"]
+    # LM converges per track; Adam's 1000 steps on all depths at once end at most a little above (or on) it
+    assert a["cost_ours"] <= a["cost_torch"] * (1 + 1e-3)
+    assert res["total"]["ours_s"] == pytest.approx(sum(s["ours_s"] for s in res["stages"].values()))
+    assert "| **total** |" in capsys.readouterr().out
