@@ -3,6 +3,11 @@
 Geometry (SE(3), projection, the depth warp and occlusion rule, pose errors, rigidity), attention, matching
 (dual-softmax, mutual nearest neighbours, fixed-size extraction), fine matching, position encodings, feature
 sampling, losses; and the file plumbing (`ops.files`: atomic writes, the config codec).
+
+The JAX-only kernels (attention, dual-softmax and match extraction, fine windows and expectations, feature
+sampling, losses) are `jax.jit` functions with `inline=True`: called on their own they run as one compiled
+program per shape (not one per array operation), and inside a network's jit they trace into the caller's
+program exactly as plain functions would. Their int, shape and plain-float options are static arguments.
 """
 
 from onepose_jax.ops._exports import lazy_exports

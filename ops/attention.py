@@ -7,6 +7,8 @@ numerics so they can be checked against the torch reference in isolation.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -33,6 +35,7 @@ def _check_mask(mask: Array | np.ndarray | None, expected: tuple[int, ...], name
         raise ValueError(f"{name} must have shape {list(expected)} ([*B, length]), got {list(mask.shape)}")
 
 
+@functools.partial(jax.jit, inline=True, static_argnames=("axis",))
 def masked_softmax(
     x: Float[ArrayLike, "*shape"], mask: Bool[ArrayLike, "*#shape"] | None, axis: int
 ) -> Float[Array, "*shape"]:
@@ -53,6 +56,7 @@ def masked_softmax(
     return e / jnp.where(denom > 0, denom, jnp.ones_like(denom))
 
 
+@functools.partial(jax.jit, inline=True, static_argnames=("eps",))
 def linear_attention(
     q: Float[ArrayLike, "*B L H D"],
     k: Float[ArrayLike, "*B S H D"],
@@ -89,6 +93,7 @@ def linear_attention(
     return msg * length
 
 
+@functools.partial(jax.jit, inline=True)
 def full_attention(
     q: Float[ArrayLike, "*B L H D"],
     k: Float[ArrayLike, "*B S H D"],

@@ -7,6 +7,7 @@ the window of coarse cell (row, col) is centred on fine pixel (stride * row, str
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -44,6 +45,7 @@ def _pad_hw(feat: Array | np.ndarray, pad: int) -> Array:
     return jnp.pad(feat, widths)
 
 
+@functools.partial(jax.jit, inline=True, static_argnames=('window', 'stride'))
 def unfold_windows(feat: Float[ArrayLike, "*B H W C"], window: int, stride: int) -> Float[Array, "*B L WW C"]:
     """All `window x window` windows of a fine map, one per coarse cell (torch `F.unfold` layout).
 
@@ -63,6 +65,7 @@ def unfold_windows(feat: Float[ArrayLike, "*B H W C"], window: int, stride: int)
     return out.reshape(*feat.shape[:-3], hc * wc, window * window, feat.shape[-1])
 
 
+@functools.partial(jax.jit, inline=True, static_argnames=('grid_w', 'window', 'stride'))
 def gather_windows(
     feat: Float[ArrayLike, "H W C"], cell_ids: Int[ArrayLike, " M"], grid_w: int, window: int, stride: int
 ) -> Float[Array, "M WW C"]:
@@ -102,6 +105,7 @@ def _normalized_grid(n: int) -> np.ndarray:
     return ((i / np.float32(n - 1)) - np.float32(0.5)) * np.float32(2)
 
 
+@functools.partial(jax.jit, inline=True)
 def spatial_expectation(
     heatmap: Float[ArrayLike, "M Hh Ww"],
 ) -> tuple[Float[Array, "M 2"], Float[Array, " M"]]:
@@ -128,6 +132,7 @@ def spatial_expectation(
     return coords, std
 
 
+@functools.partial(jax.jit, inline=True)
 def fine_expectation(
     feat_ref: Float[ArrayLike, "M C"], feat_win: Float[ArrayLike, "M WW C"]
 ) -> Float[Array, "M 3"]:

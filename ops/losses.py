@@ -7,6 +7,7 @@ them, so shapes are static and the functions jit and vmap. Means are taken over 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import jax
@@ -45,6 +46,7 @@ def _masked_mean(x: Array, mask: Array) -> Array:
     return total / jnp.maximum(n, 1).astype(x.dtype)
 
 
+@functools.partial(jax.jit, inline=True, static_argnames=('gamma', 'pos_weight', 'neg_weight', 'neg_alpha'))
 def focal_loss(
     conf: Float[ArrayLike, "*b L0 L1"],
     conf_gt: Shaped[ArrayLike, "*b L0 L1"],
@@ -147,6 +149,7 @@ def _correct_mask(expec_f_gt: Array, valid: Array, correct_thr: float) -> Array:
     return valid & (jnp.max(jnp.abs(expec_f_gt), axis=-1) < correct_thr)
 
 
+@functools.partial(jax.jit, inline=True, static_argnames=('correct_thr',))
 def fine_l2_loss(
     expec_f: Float[ArrayLike, "M C"],
     expec_f_gt: Float[ArrayLike, "M 2"],
@@ -166,6 +169,7 @@ def fine_l2_loss(
     return _masked_mean(l2, correct)
 
 
+@functools.partial(jax.jit, inline=True, static_argnames=('correct_thr',))
 def fine_l2_with_std_loss(
     expec_f: Float[ArrayLike, "M 3"],
     expec_f_gt: Float[ArrayLike, "M 2"],

@@ -7,8 +7,10 @@ for LoFTR), columns the second side (query / image1 cells, row-major `l = row * 
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
@@ -25,6 +27,7 @@ def _check_side_mask(mask: Array | np.ndarray | None, expected: tuple[int, ...],
         raise ValueError(f"{name} must have shape {list(expected)}, got {list(mask.shape)}")
 
 
+@functools.partial(jax.jit, inline=True, static_argnames=('temperature',))
 def similarity(
     feat0: Float[ArrayLike, "*B L C"], feat1: Float[ArrayLike, "*B S C"], temperature: float
 ) -> Float[Array, "*B L S"]:
@@ -48,6 +51,7 @@ def similarity(
     return jnp.einsum("...lc,...sc->...ls", f0, f1) / temperature
 
 
+@functools.partial(jax.jit, inline=True)
 def dual_softmax(
     sim: Float[ArrayLike, "*B L S"],
     mask0: Bool[ArrayLike, "*B L"] | None = None,
@@ -130,6 +134,7 @@ class Matches(NamedTuple):
     num: Int[Array, ""]
 
 
+@functools.partial(jax.jit, inline=True, static_argnames=('max_matches',))
 def extract_matches(mask: Bool[ArrayLike, "L S"], conf: Float[ArrayLike, "L S"], max_matches: int) -> Matches:
     """Turn a match mask into `max_matches` fixed-size (i, j, conf) rows, ordered like `torch.where`.
 

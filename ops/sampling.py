@@ -9,6 +9,9 @@ as (x, y) = (column, row) in pixels of the input image of size `image_hw = (H_im
 
 from __future__ import annotations
 
+import functools
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
@@ -59,6 +62,7 @@ def _read(feat: Array | np.ndarray, iy: Array, ix: Array) -> Array:
     return jnp.where(inside[:, None], feat[yi, xi], jnp.zeros((), feat.dtype))
 
 
+@functools.partial(jax.jit, inline=True, static_argnames=('image_hw',))
 def sample_nearest(
     feat: Float[ArrayLike, "h w C"], pts: Float[ArrayLike, "M 2"], image_hw: tuple[int, int]
 ) -> Float[Array, "M C"]:
@@ -76,6 +80,7 @@ def sample_nearest(
     return _read(feat, jnp.round(iy), jnp.round(ix))
 
 
+@functools.partial(jax.jit, inline=True, static_argnames=('image_hw',))
 def sample_bilinear(
     feat: Float[ArrayLike, "h w C"], pts: Float[ArrayLike, "M 2"], image_hw: tuple[int, int]
 ) -> Float[Array, "M C"]:

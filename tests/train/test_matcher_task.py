@@ -334,8 +334,9 @@ def test_cli_trains_the_matcher(capture, saved_model, tmp_path, capsys):
     more = tmp_path / "more"
     assert run(["matcher", "--workdir", str(more), "--init", str(tmp_path / "best"), "--task.captures", str(capture),
                 "--task.loftr", "random", "--task.size", str(S), "--task.grid-stride", "8", "--task.max-points", "128",
-                "--task.num-fine", "8", "--batch-size", "2", "--max-steps", "1", "--log-every", "1",
-                "--no-tensorboard", "--no-async-checkpointing"]) == 0
+                "--task.num-fine", "8", "--batch-size", "2", "--max-steps", "2", "--log-every", "1",
+                "--no-tensorboard", "--no-async-checkpointing"]) == 0  # the first run's step program (its lr
+    # schedule spans --max-steps): compiled once, then read from the persistent compilation cache
     assert json.loads((more / "config.json").read_text())["extra"]["init"] == str(tmp_path / "best")
     # the exported matcher through `onepose evaluate-matcher` (the held-out figures' command)
     from onepose_jax.cli.main import main

@@ -152,7 +152,15 @@ def _stop_after_first_checkpoint(workdir, sig):
     assert proc.poll() is None, "training finished before it could be stopped"
     assert _held(workdir), "the run did not reach its first checkpoint in 240 s"
     proc.send_signal(sig)  # the main thread waits for data (timed waits): it handles the signal at once
-    _, err = proc.communicate(timeout=180)
+    try:
+        _, err = proc.communicate(timeout=180)
+    except subprocess.TimeoutExpired:
+        # every thread's stack (faulthandler, registered in the script), so a stop that hangs says where
+        proc.send_signal(signal.SIGUSR1)
+        time.sleep(2)
+        proc.kill()
+        _, err = proc.communicate()
+        pytest.fail(f"the run did not stop within 180 s of signal {sig}; its threads:\n{err[-6000:]}")
     gate.touch()  # nothing waits on it any more
     ckdir = workdir / "checkpoints"
     saved = sorted(int(p.name) for p in ckdir.iterdir() if p.name.isdigit())
@@ -345,4 +353,7 @@ def test_a_moved_run_folder_resumes(tmp_path, quick_run):
 
 
 if __name__ == "__main__":
+    import faulthandler
+
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # where a stuck run waits (see _stop_after_...)
     main(sys.argv[1], float(sys.argv[2]), sys.argv[3] if len(sys.argv) > 3 else None)
