@@ -356,4 +356,8 @@ if __name__ == "__main__":
     import faulthandler
 
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # where a stuck run waits (see _stop_after_...)
+    # Ctrl-C as at a terminal, whoever started the test run: a shell starts background jobs with SIGINT
+    # ignored (SIG_IGN), children inherit that, and Python then installs no KeyboardInterrupt handler, so
+    # the Ctrl-C test's run would never see its SIGINT (it hung so under `nohup .ci/run &`)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     main(sys.argv[1], float(sys.argv[2]), sys.argv[3] if len(sys.argv) > 3 else None)
