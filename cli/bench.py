@@ -80,10 +80,16 @@ def parse_args(argv: list[str]) -> BenchArgs:
     return parse(BenchArgs, argv, prog="onepose bench")
 
 
-def _write_json(path: Path, payload: dict) -> None:
+def _finish(args: BenchArgs, argv: list[str], out: dict, threads: dict, table: str) -> int:
+    """Record the threads and the command in the results, print the table, write the JSON if asked."""
     from onepose_jax.ops.files import atomic_write_bytes
 
-    atomic_write_bytes(path, json.dumps(payload, indent=1, default=float).encode())
+    out.update(threads=threads, command=shlex.join(["onepose", "bench", *argv]))
+    print(table)
+    if args.json is not None:
+        atomic_write_bytes(args.json, json.dumps(out, indent=1, default=float).encode())
+        print(f"wrote {args.json}")
+    return 0
 
 
 def run(argv: list[str]) -> int:
@@ -120,13 +126,7 @@ def run(argv: list[str]) -> int:
     print(f"[bench] CPUs {threads['cpus']}, torch threads {threads.get('torch_threads')}, "
           f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}", flush=True)
     out = run_benchmarks(settings, args.reference_repo, log=lambda s: print(s, flush=True))
-    out["threads"] = threads
-    out["command"] = shlex.join(["onepose", "bench", *argv])
-    print(markdown_table(out))
-    if args.json is not None:
-        _write_json(args.json, out)
-        print(f"wrote {args.json}")
-    return 0
+    return _finish(args, argv, out, threads, markdown_table(out))
 
 
 def _check_reference(repo: Path) -> None:
@@ -150,12 +150,7 @@ def _run_sfm(args: BenchArgs, argv: list[str]) -> int:
     loftr, _ = load_loftr_model(args.loftr_weights)
     out = bench_sfm(args.reference_repo, loftr, args.model, capture=args.capture, max_pairs=args.pairs,
                     repeats=args.repeats or 1, warmup=args.warmup, log=lambda s: print(s, flush=True))
-    out.update(threads=threads, command=shlex.join(["onepose", "bench", *argv]))
-    print(markdown_summary(out))
-    if args.json is not None:
-        _write_json(args.json, out)
-        print(f"wrote {args.json}")
-    return 0
+    return _finish(args, argv, out, threads, markdown_summary(out))
 
 
 def _run_pose(args: BenchArgs, argv: list[str]) -> int:
@@ -181,9 +176,4 @@ def _run_pose(args: BenchArgs, argv: list[str]) -> int:
                              stages=not args.no_stages)
     out = bench_pose(args.reference_repo, net, model, args.sequence, frames=args.frames, size=args.size,
                      settings=settings, log=lambda s: print(s, flush=True))
-    out.update(threads=threads, command=shlex.join(["onepose", "bench", *argv]))
-    print(markdown_summary(out))
-    if args.json is not None:
-        _write_json(args.json, out)
-        print(f"wrote {args.json}")
-    return 0
+    return _finish(args, argv, out, threads, markdown_summary(out))

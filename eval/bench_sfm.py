@@ -68,10 +68,6 @@ def load_run(model_dir: str | Path, capture: str | Path | None = None):
     return cap, config, stages, report
 
 
-def _ragged(flat: np.ndarray, offsets: np.ndarray) -> list[np.ndarray]:
-    return [flat[offsets[i]:offsets[i + 1]] for i in range(len(offsets) - 1)]
-
-
 def _torch(a: np.ndarray, dtype=None):
     import torch
 
@@ -92,13 +88,13 @@ def bench_sfm(reference_repo: str | Path, loftr, model_dir: str | Path, *, captu
     from onepose_jax.eval.reference_torch import load_sfm_loftr_reference, reference_depth_optimiser
     from onepose_jax.sfm.depth_solve import residuals, solve_depths
     from onepose_jax.sfm.features import backbone_maps
-    from onepose_jax.sfm.reconstruct import coarse_match_pairs
-    from onepose_jax.sfm.refine import depth_tracks, fine_match_tracks
+    from onepose_jax.sfm.reconstruct import coarse_match_pairs, split_ragged
+    from onepose_jax.sfm.refine import depth_tracks, fine_match_tracks, track_groups
     from scipy.spatial.transform import Rotation
 
     cap, config, st, report = load_run(model_dir, capture)
     pairs = st["pairs"]["pairs"].reshape(-1, 2)
-    matches = _ragged(st["coarse"]["matches"], st["coarse"]["offsets"])
+    matches = split_ragged(st["coarse"]["matches"], st["coarse"]["offsets"])
     if max_pairs is not None:
         pairs, matches = pairs[:max_pairs], matches[:max_pairs]
     thr = loftr.config.match_coarse.thr if config.coarse_thr is None else config.coarse_thr
@@ -148,17 +144,14 @@ def bench_sfm(reference_repo: str | Path, loftr, model_dir: str | Path, *, captu
     if not config.refine:
         return _totals(out)
     maps = state["maps"] if max_pairs is None else backbone_maps(loftr, images, chunk=8)
-    kps = _ragged(st["keypoints"]["keypoints"], st["keypoints"]["kp_offsets"])
+    kps = split_ragged(st["keypoints"]["keypoints"], st["keypoints"]["kp_offsets"])
     tr, fm = st["triangulate"], st["fine"]
     obs_point, obs_image, obs_kp, ref = tr["obs_point"], tr["obs_image"], tr["obs_kp"], fm["ref_row"]
 
     # ---- fine: the same (reference image, other image) groups on both sides
-    xy = np.stack([kps[i][k] for i, k in zip(obs_image, obs_kp, strict=True)]).astype(np.float64) + 0.5
+    xy, groups = track_groups(kps, obs_point, obs_image, obs_kp, ref)
     ref_of_row = ref[obs_point]
     others = np.nonzero(ref_of_row != np.arange(len(obs_point)))[0]
-    groups: dict[tuple[int, int], list[int]] = {}
-    for r in others.tolist():
-        groups.setdefault((int(obs_image[ref_of_row[r]]), int(obs_image[r])), []).append(r)
     ref_f = load_sfm_loftr_reference(reference_repo, loftr, fine=True)
 
     def ours_fine():

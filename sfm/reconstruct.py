@@ -180,7 +180,8 @@ def _ragged(arrays: list[np.ndarray], dtype, width: int) -> tuple[np.ndarray, np
     return flat, offsets
 
 
-def _split(flat: np.ndarray, offsets: np.ndarray) -> list[np.ndarray]:
+def split_ragged(flat: np.ndarray, offsets: np.ndarray) -> list[np.ndarray]:
+    """The rows of a stage's flat array as one array per item (`offsets` [n + 1])."""
     return [flat[offsets[i]:offsets[i + 1]] for i in range(len(offsets) - 1)]
 
 
@@ -293,7 +294,7 @@ def reconstruct(obj_dir: str | Path, out: str | Path, loftr, config: Reconstruct
         return {"matches": flat, "offsets": off}
 
     cm = stages.run("coarse", _digest(in_key, cfg_key, "coarse"), coarse)
-    matches = _split(cm["matches"], cm["offsets"])
+    matches = split_ragged(cm["matches"], cm["offsets"])
     report["stages"]["coarse"]["matches"] = int(len(cm["matches"]))
     if len(cm["matches"]) == 0:
         raise ReconstructionError(f"{cap.path}: LoFTR found no coarse matches in {len(pairs)} pairs")
@@ -306,13 +307,13 @@ def reconstruct(obj_dir: str | Path, out: str | Path, loftr, config: Reconstruct
         return {"keypoints": k, "kp_offsets": ko, "scores": s[:, 0], "index_matches": m, "match_offsets": mo}
 
     kp = stages.run("keypoints", _digest(in_key, cfg_key, "keypoints"), keypoints)
-    kps = _split(kp["keypoints"], kp["kp_offsets"])
+    kps = split_ragged(kp["keypoints"], kp["kp_offsets"])
     report["stages"]["keypoints"]["count"] = int(len(kp["keypoints"]))
     size_wh = (cap.images.shape[2], cap.images.shape[1])
 
     def tri():
         t = triangulate(out / "colmap" / "coarse_work", list(cap.names), cap.K, cap.T_cam_obj, size_wh, kps, pairs,
-                        _split(kp["index_matches"], kp["match_offsets"]), verification=config.verification)
+                        split_ragged(kp["index_matches"], kp["match_offsets"]), verification=config.verification)
         return {"points": t.points, "error": t.error, "obs_point": t.obs_point, "obs_image": t.obs_image,
                 "obs_kp": t.obs_kp}
 

@@ -74,6 +74,20 @@ def _jitted_refine():
     return run
 
 
+def track_groups(keypoints: list[np.ndarray], obs_point, obs_image, obs_kp, ref_row: np.ndarray
+                 ) -> tuple[np.ndarray, dict[tuple[int, int], list[int]]]:
+    """Every observation's COLMAP pixel `[M, 2]` (grid + 0.5) and the fine stage's groups: {(reference image,
+    other image): rows of the other image's observations whose track has its reference node in that image}."""
+    obs_point, obs_image, obs_kp = (np.asarray(a, np.int64) for a in (obs_point, obs_image, obs_kp))
+    xy = np.stack([np.asarray(keypoints[i][k], np.float64) for i, k in zip(obs_image, obs_kp, strict=True)]) + 0.5 \
+        if len(obs_point) else np.zeros((0, 2))
+    ref_of_row = ref_row[obs_point]
+    groups: dict[tuple[int, int], list[int]] = {}
+    for r in np.nonzero(ref_of_row != np.arange(len(obs_point)))[0].tolist():
+        groups.setdefault((int(obs_image[ref_of_row[r]]), int(obs_image[r])), []).append(r)
+    return xy, groups
+
+
 def fine_match_tracks(loftr, maps: tuple[np.ndarray, np.ndarray], keypoints: list[np.ndarray], obs_point, obs_image, obs_kp,
                       ref_row: np.ndarray, *, buckets: tuple[int, ...] = (128, 512, 2048),
                       progress: Callable[[int], None] | None = None) -> np.ndarray:
@@ -86,15 +100,9 @@ def fine_match_tracks(loftr, maps: tuple[np.ndarray, np.ndarray], keypoints: lis
     """
     import jax.numpy as jnp
 
-    obs_point, obs_image, obs_kp = (np.asarray(a, np.int64) for a in (obs_point, obs_image, obs_kp))
-    xy = np.stack([np.asarray(keypoints[i][k], np.float64) for i, k in zip(obs_image, obs_kp, strict=True)]) + 0.5 \
-        if len(obs_point) else np.zeros((0, 2))
+    xy, groups = track_groups(keypoints, obs_point, obs_image, obs_kp, ref_row)
     target = xy.copy()
-    ref_of_row = ref_row[obs_point]
-    others = np.nonzero(ref_of_row != np.arange(len(obs_point)))[0]
-    groups: dict[tuple[int, int], list[int]] = {}
-    for r in others.tolist():
-        groups.setdefault((int(obs_image[ref_of_row[r]]), int(obs_image[r])), []).append(r)
+    ref_of_row = ref_row[np.asarray(obs_point, np.int64)]
     run = _jitted_refine()
     loftr.eval()
     coarse, fine = maps

@@ -165,7 +165,7 @@ def test_a_rerun_skips_finished_stages_and_gives_the_same_model(reconstructed, s
 def test_triangulation_is_the_same_on_every_run(reconstructed, small_capture, tmp_path):
     """COLMAP's verification and triangulator seed from the clock unless told otherwise (the point count then
     varied from run to run on the same matches); `sfm.triangulate` fixes their seeds."""
-    from onepose_jax.sfm.reconstruct import ReconstructConfig, _split, read_capture
+    from onepose_jax.sfm.reconstruct import ReconstructConfig, read_capture, split_ragged
     from onepose_jax.sfm.triangulate import triangulate
 
     cap = read_capture(small_capture, ReconstructConfig(down_ratio=1))
@@ -174,8 +174,8 @@ def test_triangulation_is_the_same_on_every_run(reconstructed, small_capture, tm
     before = np.load(stages / "triangulate.npz")
     for run in range(2):
         t = triangulate(tmp_path / str(run), list(cap.names), cap.K, cap.T_cam_obj,
-                        (cap.images.shape[2], cap.images.shape[1]), _split(kp["keypoints"], kp["kp_offsets"]),
-                        pairs, _split(kp["index_matches"], kp["match_offsets"]))
+                        (cap.images.shape[2], cap.images.shape[1]), split_ragged(kp["keypoints"], kp["kp_offsets"]),
+                        pairs, split_ragged(kp["index_matches"], kp["match_offsets"]))
         np.testing.assert_array_equal(t.points, before["points"])
         np.testing.assert_array_equal(t.obs_kp, before["obs_kp"])
 
