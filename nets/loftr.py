@@ -20,7 +20,7 @@ from onepose_jax.nets.coarse_head import check_scale, confidence, select_matches
 from onepose_jax.nets.configs import LoFTRConfig
 from onepose_jax.nets.transformer import LocalFeatureTransformer
 from onepose_jax.ops.encoding import sine_position_encoding
-from onepose_jax.ops.fine import fine_expectation, gather_windows
+from onepose_jax.ops.fine import fine_expectation, gather_windows, gather_windows_stacked
 from onepose_jax.ops.matching import border_mask
 from onepose_jax.ops.sampling import sample_bilinear, sample_nearest
 
@@ -139,6 +139,17 @@ def _flat(x):
     return x.reshape(x.shape[0], -1, x.shape[-1])
 
 
+def _clip_and_cells(kpts, fine_hw, grid_hw):
+    """Refine mode's keypoints clipped to x in [0, W-2], y in [0, H-2] (H, W = 2x the fine map) and their
+    coarse cells, round-half-to-even(y / s) * Wc + round(x / s) with s = H / Hc."""
+    h, w = fine_hw[0] * 2, fine_hw[1] * 2
+    hc, wc = grid_hw
+    lim = jnp.asarray([w - 2, h - 2], jnp.float32)
+    kpts = jnp.clip(kpts.astype(jnp.float32), 0.0, lim)
+    cell = jnp.round(kpts / jnp.float32(h / hc)).astype(jnp.int32)  # jnp.round: half to even
+    return kpts, cell[..., 1] * wc + cell[..., 0]
+
+
 class LoFTR(nnx.Module):
     """LoFTR: ResNet-FPN, PE, coarse transformer (sequential cross update), dual-softmax, fine 1/2 refinement.
 
@@ -185,7 +196,18 @@ class LoFTR(nnx.Module):
 
     def coarse(self, feats: BackboneFeatures) -> CoarseStage:
         """PE + coarse transformer + dual-softmax confidence (temperature from the config)."""
-        feat0, feat1 = self.loftr_coarse(self.position_encoded(feats.coarse0), self.position_encoded(feats.coarse1))
+        return self.coarse_from_tokens(self.coarse_tokens(feats.coarse0), self.coarse_tokens(feats.coarse1))
+
+    def coarse_tokens(self, coarse) -> Float[Array, "B L C"]:
+        """One image's part of `coarse`: its coarse map [B, h, w, Cc] position-encoded and through the coarse
+        transformer's leading self layers, which see no other image. An SfM computes this once per image and
+        matches each image against many others with `coarse_from_tokens`."""
+        return self.loftr_coarse.self_layers(self.position_encoded(coarse))
+
+    def coarse_from_tokens(self, tokens0, tokens1) -> CoarseStage:
+        """The rest of `coarse` from two images' `coarse_tokens` [B, L, Cc]: the remaining layers and the
+        dual-softmax confidence."""
+        feat0, feat1 = self.loftr_coarse(tokens0, tokens1, start=self.loftr_coarse.num_leading_self)
         conf = confidence(feat0, feat1, self.config.match_coarse.temperature)
         return CoarseStage(feat0, feat1, conf)
 
@@ -281,16 +303,8 @@ class LoFTR(nnx.Module):
         if self.config.fine_concat_coarse_feat:
             raise ValueError("refine mode needs fine_concat_coarse_feat=False (the SfM LoFTR config, e.g. LOFTR_SFM)")
 
-        def clip_and_cells(kpts, fine, coarse):
-            h, w = fine.shape[1] * 2, fine.shape[2] * 2
-            hc, wc = coarse.shape[1:3]
-            lim = jnp.asarray([w - 2, h - 2], jnp.float32)
-            kpts = jnp.clip(kpts.astype(jnp.float32), 0.0, lim)
-            cell = jnp.round(kpts / jnp.float32(h / hc)).astype(jnp.int32)  # jnp.round: half to even
-            return kpts, cell[..., 1] * wc + cell[..., 0]
-
-        k0, i_ids = clip_and_cells(mkpts0_c, feats.fine0, feats.coarse0)
-        k1, j_ids = clip_and_cells(mkpts1_c, feats.fine1, feats.coarse1)
+        k0, i_ids = _clip_and_cells(mkpts0_c, feats.fine0.shape[1:3], feats.coarse0.shape[1:3])
+        k1, j_ids = _clip_and_cells(mkpts1_c, feats.fine1.shape[1:3], feats.coarse1.shape[1:3])
         fs = self.fine(feats, i_ids, j_ids)
         k1_f = k1 + self.fine_offset_px(feats, fs.expec_f)
         hw0 = (feats.fine0.shape[1] * 2, feats.fine0.shape[2] * 2)
@@ -302,3 +316,35 @@ class LoFTR(nnx.Module):
             near(feats.coarse0, k0, hw0), near(feats.coarse1, k1_f, hw1),
             bil(feats.fine0, k0, hw0), bil(feats.fine1, k1_f, hw1),
         )
+
+    def refine_stacked(self, fine_maps, grid_hw: tuple[int, int], image0_ids, mkpts0_c, image1_ids, mkpts1_c
+                       ) -> Float[Array, "M 2"]:
+        """`refine_features`'s mkpts1_f for many image pairs in one call, from a stack of fine maps.
+
+        Row m refines mkpts1_c[m] (image image1_ids[m]) around mkpts0_c[m] (image image0_ids[m]) with the
+        same clipping, cells and windows as `refine`; the SfM fine stage puts all of its observations, of all
+        pairs, through this in a few padded calls. Args: fine_maps [N, Hf, Wf, Cf], every image's fine map
+        (`sfm.features.backbone_maps`); grid_hw the coarse grid (Hc, Wc) of those images; image0_ids,
+        image1_ids int [M] in [0, N); mkpts0_c, mkpts1_c [M, 2] (x, y) pixels. Returns mkpts1_f [M, 2].
+        Rows are independent: pad M with any rows and ignore them.
+        """
+        if self.config.fine_concat_coarse_feat:
+            raise ValueError("refine mode needs fine_concat_coarse_feat=False (the SfM LoFTR config, e.g. LOFTR_SFM)")
+        m = mkpts0_c.shape[0]
+        for name, a, shape in (("image0_ids", image0_ids, (m,)), ("image1_ids", image1_ids, (m,)),
+                               ("mkpts0_c", mkpts0_c, (m, 2)), ("mkpts1_c", mkpts1_c, (m, 2))):
+            if tuple(a.shape) != shape:
+                raise ValueError(f"{name} must have shape {list(shape)} (M = len(mkpts0_c)), got {list(a.shape)}")
+        fine_hw = fine_maps.shape[1:3]
+        hc, wc = grid_hw
+        stride = fine_hw[1] // wc
+        if stride * wc != fine_hw[1] or stride * hc != fine_hw[0]:
+            raise ValueError(f"grid_hw {tuple(grid_hw)} does not divide the fine maps' {tuple(fine_hw)}")
+        k0, i_ids = _clip_and_cells(mkpts0_c, fine_hw, grid_hw)
+        k1, j_ids = _clip_and_cells(mkpts1_c, fine_hw, grid_hw)
+        win = self.config.fine_window_size
+        win0 = gather_windows_stacked(fine_maps, image0_ids, i_ids, wc, win, stride)
+        win1 = gather_windows_stacked(fine_maps, image1_ids, j_ids, wc, win, stride)
+        win0, win1 = self.loftr_fine(win0[None], win1[None])
+        expec = fine_expectation(win0[0, :, win0.shape[-2] // 2, :], win1[0])
+        return k1 + expec[:, :2] * jnp.float32((win // 2) * 2)  # fine_offset_px: the fine map is 1/2 scale

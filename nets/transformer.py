@@ -75,18 +75,42 @@ class LocalFeatureTransformer(nnx.Module):
             [LoFTREncoderLayer(config.d_model, config.nhead, config.attention, rngs=rngs) for _ in config.layer_names]
         )
 
-    def per_layer(self, feat0, feat1, mask0=None, mask1=None) -> LayerOutputs:
-        """Run every layer; returns the outputs of both streams after each layer.
+    @property
+    def num_leading_self(self) -> int:
+        """How many layers at the start are self layers. Their outputs depend on one stream only, so a caller
+        that matches one image against many computes them once per image (`self_layers`, then `start=`)."""
+        n = 0
+        for kind in self.config.layer_names:
+            if kind != "self":
+                break
+            n += 1
+        return n
 
-        Args: feat0 [*B, L, d], feat1 [*B, S, d], mask0 [*B, L], mask1 [*B, S] bool (True = real token).
+    def self_layers(self, feat, mask=None):
+        """The leading self layers (`num_leading_self`) on one stream feat [*B, L, d], mask [*B, L]: what
+        `per_layer` computes for either stream before its first cross layer."""
+        if feat.shape[-1] != self.config.d_model:
+            raise ValueError(f"transformer inputs must have {self.config.d_model} channels, got {feat.shape}")
+        for layer in list(self.layers)[:self.num_leading_self]:
+            feat = layer(feat, feat, mask, mask)
+        return feat
+
+    def per_layer(self, feat0, feat1, mask0=None, mask1=None, start: int = 0) -> LayerOutputs:
+        """Run the layers from `start` on; returns the outputs of both streams after each of them.
+
+        Args: feat0 [*B, L, d], feat1 [*B, S, d], mask0 [*B, L], mask1 [*B, S] bool (True = real token);
+        start: the first layer to run (the streams are the outputs of the layers before it, e.g. of
+        `self_layers` with start = `num_leading_self`).
         """
         d = self.config.d_model
         if feat0.shape[-1] != d or feat1.shape[-1] != d:
             raise ValueError(f"transformer inputs must have {d} channels, got {feat0.shape} and {feat1.shape}")
         if feat0.shape[:-2] != feat1.shape[:-2]:
             raise ValueError(f"batch shapes of the two streams differ: {feat0.shape} vs {feat1.shape}")
+        if not 0 <= start <= len(self.layers):
+            raise ValueError(f"start must be in [0, {len(self.layers)}], got {start}")
         out0, out1 = [], []
-        for layer, kind in zip(self.layers, self.config.layer_names, strict=True):
+        for layer, kind in list(zip(self.layers, self.config.layer_names, strict=True))[start:]:
             if kind == "self":
                 feat0, feat1 = layer(feat0, feat0, mask0, mask0), layer(feat1, feat1, mask1, mask1)
             elif self.simultaneous:
@@ -98,7 +122,9 @@ class LocalFeatureTransformer(nnx.Module):
             out1.append(feat1)
         return LayerOutputs(out0, out1)
 
-    def __call__(self, feat0, feat1, mask0=None, mask1=None):
+    def __call__(self, feat0, feat1, mask0=None, mask1=None, start: int = 0):
         """Final (feat0 [*B, L, d], feat1 [*B, S, d]); see `per_layer` for the arguments."""
-        outs = self.per_layer(feat0, feat1, mask0, mask1)
+        outs = self.per_layer(feat0, feat1, mask0, mask1, start)
+        if not outs.feat0:
+            return feat0, feat1
         return outs.feat0[-1], outs.feat1[-1]

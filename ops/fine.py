@@ -75,22 +75,44 @@ def gather_windows(
     `[0, (H // stride) * grid_w)` (ids outside are clamped to that range); grid_w = W // stride.
     Returns `[M, window * window, C]`.
     """
-    _check_window(window, stride)
     _check_fine_map(feat, stride, batched=False)
     if cell_ids.ndim != 1:
         raise ValueError(f"cell_ids must have shape [M], got {list(cell_ids.shape)}")
-    if grid_w * stride != feat.shape[1]:
-        raise ValueError(f"grid_w must equal W // stride = {feat.shape[1] // stride}, got {grid_w}")
-    padded = _pad_hw(feat, window // 2)
+    return gather_windows_stacked(feat[None], jnp.zeros(cell_ids.shape, jnp.int32), cell_ids,
+                                  grid_w, window, stride)
+
+
+@functools.partial(jax.jit, inline=True, static_argnames=('grid_w', 'window', 'stride'))
+def gather_windows_stacked(
+    feats: Float[ArrayLike, "N H W C"], image_ids: Int[ArrayLike, " M"], cell_ids: Int[ArrayLike, " M"],
+    grid_w: int, window: int, stride: int,
+) -> Float[Array, "M WW C"]:
+    """Window m of image `image_ids[m]`'s fine map at its coarse cell `cell_ids[m]`: `gather_windows` over a
+    stack of maps in one gather, without copying any map per row.
+
+    Args: feats `[N, H, W, C]`, the fine maps of N images of one size; image_ids `[M]` int in `[0, N)`;
+    cell_ids `[M]` int as in `gather_windows` (clamped to the grid). Returns `[M, window * window, C]`.
+    """
+    _check_window(window, stride)
+    _check_fine_map(feats, stride, batched=True)
+    if feats.ndim != 4:
+        raise ValueError(f"feats must have shape [N, H, W, C], got {list(feats.shape)}")
+    if cell_ids.ndim != 1 or image_ids.shape != cell_ids.shape:
+        raise ValueError(f"image_ids and cell_ids must both have shape [M], got {list(image_ids.shape)} and "
+                         f"{list(cell_ids.shape)}")
+    if grid_w * stride != feats.shape[2]:
+        raise ValueError(f"grid_w must equal W // stride = {feats.shape[2] // stride}, got {grid_w}")
+    padded = _pad_hw(feats, window // 2)
     # Clamp so that a padding id (e.g. -1 or L) reads a real window instead of wrapping around.
-    ids = jnp.clip(cell_ids, 0, (feat.shape[0] // stride) * grid_w - 1)
+    ids = jnp.clip(cell_ids, 0, (feats.shape[1] // stride) * grid_w - 1)
+    img = jnp.clip(image_ids, 0, feats.shape[0] - 1)
     row = (ids // grid_w) * stride
     col = (ids % grid_w) * stride
     offsets = jnp.arange(window)
     rows = row[:, None] + offsets[None, :]  # [M, window] in padded coordinates
     cols = col[:, None] + offsets[None, :]
-    out = padded[rows[:, :, None], cols[:, None, :]]  # [M, window, window, C]
-    return out.reshape(cell_ids.shape[0], window * window, feat.shape[-1])
+    out = padded[img[:, None, None], rows[:, :, None], cols[:, None, :]]  # [M, window, window, C]
+    return out.reshape(cell_ids.shape[0], window * window, feats.shape[-1])
 
 
 def _normalized_grid(n: int) -> np.ndarray:

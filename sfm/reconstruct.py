@@ -196,33 +196,49 @@ def coarse_match_pairs(loftr, maps: tuple[np.ndarray, np.ndarray], pairs: np.nda
     """Coarse-only LoFTR matches [M, 5] (x0, y0, x1, y1, conf: grid points 8 (i % w, i // w), as the
     reference's coarse mode) of every pair.
 
-    maps: every image's backbone maps (`sfm.features.backbone_maps`), computed once and reused for all of its
-    pairs, where the reference recomputes them per pair; pairs then go through the coarse transformer and matching `batch` at a time in one jitted program
-    (fixed-size outputs, the last batch padded).
+    maps: every image's backbone maps (`sfm.features.backbone_maps`). What depends on one image only is computed
+    once per image and reused for all of its pairs, where the reference recomputes it per pair: the backbone,
+    and `LoFTR.coarse_tokens` (position encoding and the transformer's leading self layer). Pairs then go
+    through the remaining layers and the matching `batch` at a time in one jitted program (fixed-size outputs,
+    the last batch padded).
     """
+    import jax
     import jax.numpy as jnp
     from flax import nnx
     from onepose_jax.nets.loftr import BackboneFeatures
 
+    coarse_all, fine_all = maps
+    # match_coarse reads only the maps' shapes (grid and image size): pass shapes, not the maps
+    shapes = BackboneFeatures(*(jax.ShapeDtypeStruct((batch,) + m.shape[1:], m.dtype)
+                                for m in (coarse_all, coarse_all, fine_all, fine_all)))
+
     @nnx.jit
-    def match(model, c0, c1, f0, f1, thr_):
-        feats = BackboneFeatures(c0, c1, f0, f1)
-        stage = model.coarse(feats)
-        m = model.match_coarse(stage.conf_matrix, feats, thr=thr_)
+    def tokens(model, coarse):
+        return model.coarse_tokens(coarse)
+
+    @nnx.jit
+    def match(model, t0, t1, thr_):
+        stage = model.coarse_from_tokens(t0, t1)
+        m = model.match_coarse(stage.conf_matrix, shapes, thr=thr_)
         return m.mkpts0_c, m.mkpts1_c, m.mconf, m.valid
 
     loftr.eval()
     thr_ = jnp.float32(loftr.config.match_coarse.thr if thr is None else thr)
-    coarse_all, fine_all = maps
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    used = np.unique(pairs)
+    tok = {}
+    for start in range(0, len(used), batch):  # one image's tokens do not depend on the images beside it
+        ids = used[start:start + batch]
+        out_t = tokens(loftr, jnp.asarray(coarse_all[np.concatenate([ids, np.repeat(ids[-1:], batch - len(ids))])]))
+        tok.update({int(i): out_t[k] for k, i in enumerate(ids)})
     out = []
     with _bar(len(pairs), "coarse matching", progress) as bar:
         for start in range(0, len(pairs), batch):
             chunk = pairs[start:start + batch]
             padded = np.concatenate([chunk, np.repeat(chunk[-1:], batch - len(chunk), 0)])
             k0, k1, conf, valid = (np.asarray(a) for a in match(
-                loftr, jnp.asarray(coarse_all[padded[:, 0]]), jnp.asarray(coarse_all[padded[:, 1]]),
-                jnp.asarray(fine_all[padded[:, 0]]), jnp.asarray(fine_all[padded[:, 1]]), thr_))
+                loftr, jnp.stack([tok[int(i)] for i in padded[:, 0]]), jnp.stack([tok[int(i)] for i in padded[:, 1]]),
+                thr_))
             for b in range(len(chunk)):
                 v = valid[b]
                 out.append(np.c_[k0[b][v], k1[b][v], conf[b][v]].astype(np.float64))
@@ -328,9 +344,7 @@ def reconstruct(obj_dir: str | Path, out: str | Path, loftr, config: Reconstruct
     if config.refine:
         def fine():
             ref = greedy_reference_nodes([len(k) for k in kps], tr["obs_point"], tr["obs_image"], tr["obs_kp"])
-            groups = len({(int(tr["obs_image"][ref[p]]), int(i)) for p, i in zip(tr["obs_point"], tr["obs_image"],
-                                                                               strict=True)})
-            with _bar(groups, "fine matching", progress) as bar:
+            with _bar(len(tr["obs_point"]) - len(ref), "fine matching", progress) as bar:  # non-reference rows
                 target = fine_match_tracks(loftr, maps(), kps, tr["obs_point"], tr["obs_image"], tr["obs_kp"], ref,
                                            progress=bar.update)
             return {"ref_row": ref, "target_xy": target}

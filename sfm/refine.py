@@ -65,11 +65,10 @@ def greedy_reference_nodes(num_keypoints: list[int], obs_point: np.ndarray, obs_
 @functools.cache
 def _jitted_refine():
     from flax import nnx
-    from onepose_jax.nets.loftr import BackboneFeatures
 
-    @nnx.jit
-    def run(model, c0, c1, f0, f1, k0, k1):
-        return model.refine_features(BackboneFeatures(c0, c1, f0, f1), k0, k1).mkpts1_f
+    @functools.partial(nnx.jit, static_argnames=("grid_hw",))
+    def run(model, fine, grid_hw, i0, k0, i1, k1):
+        return model.refine_stacked(fine, grid_hw, i0, k0, i1, k1)
 
     return run
 
@@ -89,37 +88,44 @@ def track_groups(keypoints: list[np.ndarray], obs_point, obs_image, obs_kp, ref_
 
 
 def fine_match_tracks(loftr, maps: tuple[np.ndarray, np.ndarray], keypoints: list[np.ndarray], obs_point, obs_image, obs_kp,
-                      ref_row: np.ndarray, *, buckets: tuple[int, ...] = (128, 512, 2048),
+                      ref_row: np.ndarray, *, buckets: tuple[int, ...] = (256, 1024),
                       progress: Callable[[int], None] | None = None) -> np.ndarray:
     """The fine-matched pixel of every non-reference observation `[M, 2]` (reference rows: their own pixel).
 
-    For each reference image and each other image sharing tracks with it, LoFTR's refine mode (window 9)
-    moves the other image's keypoint (COLMAP's pixel, grid + 0.5) around the reference keypoint, from `maps`,
-    every image's backbone maps computed once (`sfm.features.backbone_maps`; `LoFTR.refine_features`; the
-    reference recomputes both per pair); the pairs' points are padded to a bucket size so that every pair reuses one compiled program.
+    Each observation's keypoint (COLMAP's pixel, grid + 0.5) moves around its track's reference keypoint by
+    LoFTR's refine mode (window 9), from `maps`, every image's backbone maps computed once
+    (`sfm.features.backbone_maps`; the reference recomputes both images' maps per (reference image, other
+    image) group). All observations of all image pairs go through `LoFTR.refine_stacked` together, in chunks
+    of `max(buckets)` rows, the last one padded to the smallest bucket that holds it, so a new object reuses
+    the compiled programs. `progress(k)` is told each chunk's k observations.
     """
     import jax.numpy as jnp
 
     xy, groups = track_groups(keypoints, obs_point, obs_image, obs_kp, ref_row)
     target = xy.copy()
-    ref_of_row = ref_row[np.asarray(obs_point, np.int64)]
+    rows = np.asarray(sorted(r for g in groups.values() for r in g), np.int64)
+    if not len(rows):
+        return target
+    obs_image = np.asarray(obs_image, np.int64)
+    ref_of_row = ref_row[np.asarray(obs_point, np.int64)][rows]
     run = _jitted_refine()
     loftr.eval()
     coarse, fine = maps
-    for (a, b), rows in groups.items():
-        rows = np.asarray(rows)
-        for start in range(0, len(rows), max(buckets)):
-            chunk = rows[start:start + max(buckets)]
-            m = bucket(len(chunk), buckets)
-            k0 = np.zeros((1, m, 2), np.float32)
-            k1 = np.zeros((1, m, 2), np.float32)
-            k0[0, :len(chunk)] = xy[ref_of_row[chunk]]
-            k1[0, :len(chunk)] = xy[chunk]
-            out = run(loftr, jnp.asarray(coarse[a:a + 1]), jnp.asarray(coarse[b:b + 1]), jnp.asarray(fine[a:a + 1]),
-                      jnp.asarray(fine[b:b + 1]), jnp.asarray(k0), jnp.asarray(k1))
-            target[chunk] = np.asarray(out[0, :len(chunk)], np.float64)
+    grid_hw = tuple(int(n) for n in coarse.shape[1:3])
+    fine_dev = jnp.asarray(fine)
+    chunk_size = max(buckets)
+    for start in range(0, len(rows), chunk_size):
+        chunk = slice(start, min(start + chunk_size, len(rows)))
+        n = chunk.stop - chunk.start
+        m = bucket(n, buckets)
+        i0, i1 = np.zeros(m, np.int32), np.zeros(m, np.int32)
+        k0, k1 = np.zeros((m, 2), np.float32), np.zeros((m, 2), np.float32)
+        i0[:n], k0[:n] = obs_image[ref_of_row[chunk]], xy[ref_of_row[chunk]]
+        i1[:n], k1[:n] = obs_image[rows[chunk]], xy[rows[chunk]]
+        out = run(loftr, fine_dev, grid_hw, jnp.asarray(i0), jnp.asarray(k0), jnp.asarray(i1), jnp.asarray(k1))
+        target[rows[chunk]] = np.asarray(out[:n], np.float64)
         if progress is not None:
-            progress(1)
+            progress(n)
     return target
 
 

@@ -273,6 +273,26 @@ def test_masked_source_tokens_are_ignored(attention):
     np.testing.assert_allclose(np.asarray(layer(x, src, None, mask)), np.asarray(layer(x, src[:, :6])), atol=1e-5)
 
 
+def test_leading_self_layers_then_the_rest_is_the_whole_stack():
+    """self_layers on each stream, then the stack from start = num_leading_self: the whole stack's output
+    (what the SfM's per-image coarse tokens rely on); a start that skips or repeats a layer would differ."""
+    from onepose_jax.nets.configs import TransformerConfig
+    from onepose_jax.nets.transformer import LocalFeatureTransformer
+
+    cfg = TransformerConfig(16, 4, ("self", "self", "cross", "self", "cross"))
+    tr = LocalFeatureTransformer(cfg, simultaneous=False, rngs=nnx.Rngs(0))
+    assert tr.num_leading_self == 2
+    rng = np.random.default_rng(2)
+    a, b = (jnp.asarray(rng.standard_normal((2, n, 16)), jnp.float32) for n in (7, 5))
+    whole = tr(a, b)
+    split = tr(tr.self_layers(a), tr.self_layers(b), start=2)
+    for w, s_ in zip(whole, split, strict=True):
+        np.testing.assert_allclose(np.asarray(s_), np.asarray(w), rtol=1e-6, atol=1e-6)
+    assert np.abs(np.asarray(tr(a, b, start=1)[0]) - np.asarray(whole[0])).max() > 1e-3
+    with pytest.raises(ValueError, match="start must be in"):
+        tr(a, b, start=6)
+
+
 # -- input checks -----------------------------------------------------------------------------------------
 
 

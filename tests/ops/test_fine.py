@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from onepose_jax.ops.fine import fine_expectation, gather_windows, spatial_expectation, unfold_windows
+from onepose_jax.ops.fine import (
+    fine_expectation,
+    gather_windows,
+    gather_windows_stacked,
+    spatial_expectation,
+    unfold_windows,
+)
 
 
 def _readme_atol(z, name):
@@ -141,6 +147,10 @@ def test_fine_shape_errors():
         gather_windows(feat, jnp.zeros(2, jnp.int32), 4, 5, 4)
     with pytest.raises(ValueError, match=r"cell_ids must have shape \[M\]"):
         gather_windows(feat, jnp.zeros((2, 1), jnp.int32), 3, 5, 4)
+    with pytest.raises(ValueError, match=r"image_ids and cell_ids must both have shape \[M\]"):
+        gather_windows_stacked(feat[None], jnp.zeros(3, jnp.int32), jnp.zeros(2, jnp.int32), 3, 5, 4)
+    with pytest.raises(ValueError, match=r"feats must have shape \[N, H, W, C\]"):
+        gather_windows_stacked(feat, jnp.zeros(2, jnp.int32), jnp.zeros(2, jnp.int32), 3, 5, 4)
     with pytest.raises(ValueError, match=r"heatmap must have shape \[M, H, W\]"):
         spatial_expectation(jnp.zeros((5, 5)))
     with pytest.raises(ValueError, match=r"feat_win must have shape \[M, WW, C\]"):
@@ -193,3 +203,16 @@ def test_gather_windows_clamps_padding_ids():
     full = np.asarray(unfold_windows(feat, 3, 4))
     out = np.asarray(gather_windows(feat, jnp.array([-1, 6, 99], jnp.int32), 3, 3, 4))
     np.testing.assert_array_equal(out, full[[0, 5, 5]])
+
+
+def test_stacked_gather_reads_each_rows_own_image():
+    """gather_windows_stacked: row m is image image_ids[m]'s window at cell_ids[m], exactly as gather_windows
+    on that image alone (a mixed-up image index or a shared padding would show); ids are clamped as there."""
+    rng = np.random.default_rng(1)
+    feats = rng.standard_normal((3, _HC * _STRIDE, _WC * _STRIDE, _C)).astype(np.float32)
+    img = rng.integers(0, 3, 40).astype(np.int32)
+    ids = rng.integers(-2, _HC * _WC + 2, 40).astype(np.int32)
+    out = np.asarray(gather_windows_stacked(feats, img, ids, _WC, _WIN, _STRIDE))
+    for n in range(3):
+        alone = np.asarray(gather_windows(feats[n], ids[img == n], _WC, _WIN, _STRIDE))
+        np.testing.assert_array_equal(out[img == n], alone)

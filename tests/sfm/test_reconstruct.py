@@ -251,7 +251,8 @@ def test_evaluate_sfm_scores_ours_and_sift_against_the_mesh(small_capture, recon
 
 
 def test_cached_backbone_coarse_matching_equals_matching_pair_by_pair(small_capture):
-    """Each image's backbone once, pairs batched: the same matches as LoFTR's own coarse mode pair by pair."""
+    """Each image's backbone and coarse tokens (PE, leading self layer) once, pairs batched: the same matches
+    as LoFTR's own coarse mode pair by pair."""
     import jax.numpy as jnp
     from onepose_jax.nets.pretrained import load_loftr
     from onepose_jax.sfm.features import backbone_maps
@@ -272,7 +273,8 @@ def test_cached_backbone_coarse_matching_equals_matching_pair_by_pair(small_capt
 
 
 def test_refine_from_cached_maps_equals_refine_mode(small_capture):
-    """`LoFTR.refine_features` on maps computed per image gives `LoFTR.refine`'s refined keypoints."""
+    """`LoFTR.refine_features` on maps computed per image gives `LoFTR.refine`'s refined keypoints, and
+    `LoFTR.refine_stacked` (many pairs' rows at once, the SfM's fine stage) gives refine_features'."""
     import jax.numpy as jnp
     from onepose_jax.nets.loftr import BackboneFeatures
     from onepose_jax.nets.pretrained import load_loftr
@@ -291,6 +293,17 @@ def test_refine_from_cached_maps_equals_refine_mode(small_capture):
     np.testing.assert_array_equal(np.asarray(got.mkpts0_f), np.asarray(want.mkpts0_f))
     # one image's backbone alone or in a batch of two: float32 round-off only (offsets are in pixels)
     np.testing.assert_allclose(np.asarray(got.mkpts1_f), np.asarray(want.mkpts1_f), rtol=0, atol=1e-3)
+    # the SfM's path: rows of two pairs (2 -> 3 and 3 -> 1) in one call on the stack of four images' fine maps;
+    # a row refined in the wrong image or at the wrong cell would be off by pixels
+    c4, f4 = backbone_maps(loftr, cap.images[:4])
+    other = loftr.refine_features(BackboneFeatures(*(jnp.asarray(x) for x in (c4[3:4], c4[1:2], f4[3:4], f4[1:2]))),
+                                  k1, k0)
+    i0, i1 = np.repeat([2, 3], 40).astype(np.int32), np.repeat([3, 1], 40).astype(np.int32)
+    stacked = loftr.refine_stacked(jnp.asarray(f4), c4.shape[1:3], jnp.asarray(i0), jnp.concatenate([k0[0], k1[0]]),
+                                   jnp.asarray(i1), jnp.concatenate([k1[0], k0[0]]))
+    np.testing.assert_allclose(np.asarray(stacked), np.concatenate([got.mkpts1_f[0], other.mkpts1_f[0]]), rtol=0,
+                               atol=1e-3)
+    assert np.abs(np.asarray(stacked)[:40] - np.asarray(k1[0])).max() > 0.01  # the rows did move
 
 
 def test_2d3d_match_quality_of_a_matcher_and_sift_on_the_test_frames(small_capture, reconstructed, tmp_path):
