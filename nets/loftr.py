@@ -242,10 +242,15 @@ class LoFTR(nnx.Module):
         w0, w1 = feats.coarse0.shape[2], feats.coarse1.shape[2]
         fc0, fc1 = (None, None) if stage is None else (stage.feat_c0, stage.feat_c1)
         win0, win1 = self.fine_preprocess(feats.fine0, feats.fine1, i_ids, j_ids, w0, w1, fc0, fc1)
+        return self._fine_from_windows(win0, win1)
+
+    def _fine_from_windows(self, win0, win1) -> FineStage:
+        """Fine transformer on windows [B, K, WW, Cf] and the expectation of image1's window around the centre
+        token of image0's."""
         win0, win1 = self.loftr_fine(win0, win1)
         ww = win0.shape[-2]
         expec = fine_expectation(win0[..., ww // 2, :].reshape(-1, win0.shape[-1]), win1.reshape(-1, ww, win1.shape[-1]))
-        return FineStage(win0, win1, expec.reshape(*i_ids.shape, 3))
+        return FineStage(win0, win1, expec.reshape(*win0.shape[:2], 3))
 
     def fine_offset_px(self, feats: BackboneFeatures, expec_f, scale1_xy=None):
         """Pixel offset of image1's keypoint: expec_f[..., :2] * (W//2) * (H/Hf) * scale1 (SPEC 2.4)."""
@@ -345,6 +350,5 @@ class LoFTR(nnx.Module):
         win = self.config.fine_window_size
         win0 = gather_windows_stacked(fine_maps, image0_ids, i_ids, wc, win, stride)
         win1 = gather_windows_stacked(fine_maps, image1_ids, j_ids, wc, win, stride)
-        win0, win1 = self.loftr_fine(win0[None], win1[None])
-        expec = fine_expectation(win0[0, :, win0.shape[-2] // 2, :], win1[0])
+        expec = self._fine_from_windows(win0[None], win1[None]).expec_f[0]
         return k1 + expec[:, :2] * jnp.float32((win // 2) * 2)  # fine_offset_px: the fine map is 1/2 scale

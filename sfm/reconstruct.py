@@ -225,20 +225,22 @@ def coarse_match_pairs(loftr, maps: tuple[np.ndarray, np.ndarray], pairs: np.nda
     loftr.eval()
     thr_ = jnp.float32(loftr.config.match_coarse.thr if thr is None else thr)
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    if not len(pairs):
+        return []
+    # the paired images' tokens, `batch` images per call (an image's tokens do not depend on the images beside
+    # it); row pos[i] of tok is image i's
     used = np.unique(pairs)
-    tok = {}
-    for start in range(0, len(used), batch):  # one image's tokens do not depend on the images beside it
-        ids = used[start:start + batch]
-        out_t = tokens(loftr, jnp.asarray(coarse_all[np.concatenate([ids, np.repeat(ids[-1:], batch - len(ids))])]))
-        tok.update({int(i): out_t[k] for k, i in enumerate(ids)})
+    pos = np.zeros(len(coarse_all), np.int64)
+    pos[used] = np.arange(len(used))
+    ids = used[np.minimum(np.arange(-(-len(used) // batch) * batch), len(used) - 1)]
+    tok = jnp.concatenate([tokens(loftr, jnp.asarray(coarse_all[ids[s:s + batch]])) for s in range(0, len(ids), batch)])
     out = []
     with _bar(len(pairs), "coarse matching", progress) as bar:
         for start in range(0, len(pairs), batch):
             chunk = pairs[start:start + batch]
             padded = np.concatenate([chunk, np.repeat(chunk[-1:], batch - len(chunk), 0)])
             k0, k1, conf, valid = (np.asarray(a) for a in match(
-                loftr, jnp.stack([tok[int(i)] for i in padded[:, 0]]), jnp.stack([tok[int(i)] for i in padded[:, 1]]),
-                thr_))
+                loftr, tok[pos[padded[:, 0]]], tok[pos[padded[:, 1]]], thr_))
             for b in range(len(chunk)):
                 v = valid[b]
                 out.append(np.c_[k0[b][v], k1[b][v], conf[b][v]].astype(np.float64))

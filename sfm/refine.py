@@ -101,13 +101,14 @@ def fine_match_tracks(loftr, maps: tuple[np.ndarray, np.ndarray], keypoints: lis
     """
     import jax.numpy as jnp
 
-    xy, groups = track_groups(keypoints, obs_point, obs_image, obs_kp, ref_row)
+    xy, _ = track_groups(keypoints, obs_point, obs_image, obs_kp, ref_row)
     target = xy.copy()
-    rows = np.asarray(sorted(r for g in groups.values() for r in g), np.int64)
+    ref_of_row = ref_row[np.asarray(obs_point, np.int64)]
+    rows = np.nonzero(ref_of_row != np.arange(len(ref_of_row)))[0]  # the non-reference observations
     if not len(rows):
         return target
     obs_image = np.asarray(obs_image, np.int64)
-    ref_of_row = ref_row[np.asarray(obs_point, np.int64)][rows]
+    ref_of_row = ref_of_row[rows]
     run = _jitted_refine()
     loftr.eval()
     coarse, fine = maps
