@@ -78,7 +78,7 @@ def test_backbone_flop_count_matches_xla():
     XLA counts only the kernel taps inside the image (zero padding excluded) and adds the element-wise work;
     at 256 x 384 both effects are about 1 %."""
     cfg = BackboneConfig(initial_dim=16, block_dims=(16, 24, 32))
-    model = ResNetFPN(cfg, rngs=nnx.Rngs(0))
+    model = nnx.eval_shape(lambda: ResNetFPN(cfg, rngs=nnx.Rngs(0)))  # shapes suffice for the cost analysis
     g, s = nnx.split(model)
     x = jax.ShapeDtypeStruct((2, 256, 384, 1), jnp.float32)
     cost = jax.jit(lambda s, x: nnx.merge(g, s)(x)).lower(s, x).compile().cost_analysis()
@@ -111,7 +111,7 @@ def test_settings_reject_bad_values():
 def test_bfloat16_switch_makes_convs_and_dots_bf16():
     from onepose_jax.eval.bench_cases import _bf16_matmuls
 
-    model = ResNetFPN(BackboneConfig(initial_dim=8, block_dims=(8, 8, 8)), rngs=nnx.Rngs(0))
+    model = nnx.eval_shape(lambda: ResNetFPN(BackboneConfig(initial_dim=8, block_dims=(8, 8, 8)), rngs=nnx.Rngs(0)))
     _bf16_matmuls(model)
     g, s = nnx.split(model)
     hlo = jax.jit(lambda s, x: nnx.merge(g, s)(x)).lower(s, jnp.zeros((1, 32, 32, 1))).as_text()

@@ -72,17 +72,17 @@ def test_a_pose_loss_trains_the_matcher(query):
     value_and_grad = nnx.jit(nnx.value_and_grad(loss_fn))
     loss, grads = value_and_grad(matcher)
     g = nnx.state(grads, nnx.Param)
-    norms = {name: float(jnp.sqrt(sum(jnp.sum(x * x) for x in jax.tree.leaves(g[name]))))
+    g = jax.tree.map(np.asarray, g)  # the checks below in numpy: eager jnp would compile per leaf shape
+    norms = {name: float(np.sqrt(sum(np.sum(np.square(x, dtype=np.float64)) for x in jax.tree.leaves(g[name]))))
              for name in ("backbone", "loftr_fine", "loftr_coarse", "kpt_3d_pos_encoding")}
     assert float(loss) > 0 and all(np.isfinite(v) for v in norms.values()), (loss, norms)
     assert norms["loftr_fine"] > 0 and norms["backbone"] > 0
     assert norms["loftr_coarse"] == 0 and norms["kpt_3d_pos_encoding"] == 0  # not on the fine keypoints' path
     # one gradient step predicted to lower the loss by 2 %: it does (first order), by about that much
-    leaves = jax.tree.leaves(g)
-    sq = float(sum(jnp.sum(x * x) for x in leaves))
+    sq = float(sum(np.sum(np.square(x, dtype=np.float64)) for x in jax.tree.leaves(g)))
     lr = 0.02 * float(loss) / sq
     params = nnx.state(matcher, nnx.Param)
-    nnx.update(matcher, jax.tree.map(lambda p, d: p - lr * d, params, g))
-    new = float(nnx.jit(loss_fn)(matcher))
+    nnx.update(matcher, jax.tree.map(lambda p, d: jnp.asarray(np.asarray(p) - np.float32(lr) * d), params, g))
+    new = float(value_and_grad(matcher)[0])  # the compiled program again (a second one for the loss alone costs more)
     assert new < float(loss), (float(loss), new)
     assert 0.2 < (float(loss) - new) / (0.02 * float(loss)) < 5.0, (float(loss), new)

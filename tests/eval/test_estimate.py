@@ -134,15 +134,16 @@ def test_batched_frames_match_as_each_frame_alone(capture, model_dir):
 
 @pytest.mark.slow
 def test_the_command_estimates_and_scores_with_a_checkpoint_and_sift(capture, model_dir, tmp_path, capsys):
-    from flax import nnx
     from onepose_jax.cli.main import main
     from onepose_jax.nets.checkpoint import save_model
     from onepose_jax.nets.configs import MATCHER_TINY
     from onepose_jax.nets.matcher import OnePosePlusMatcher
 
+    from ..nets._load import numpy_init
+
     model_out = model_dir
     weights = tmp_path / "matcher"
-    save_model(weights, OnePosePlusMatcher(MATCHER_TINY, rngs=nnx.Rngs(0)), MATCHER_TINY)
+    save_model(weights, numpy_init(OnePosePlusMatcher, MATCHER_TINY), MATCHER_TINY)
     seq = sorted(p for p in capture.iterdir() if p.is_dir())[-1]
     out = tmp_path / "est"
     assert main(["estimate", str(model_out), str(seq), "--out", str(out), "--weights", str(weights), "--size", "128",

@@ -92,7 +92,7 @@ def test_mock_matches_torch_forward():
     with torch.no_grad():
         t = tnet.stem(torch.from_numpy(x)).permute(0, 2, 3, 1)
         want = tnet.norm(tnet.head(t)).numpy()
-    model = MockNet(rngs=nnx.Rngs(0))
+    model = nnx.eval_shape(lambda: MockNet(rngs=nnx.Rngs(0)))  # every array comes from the state dict
     report = load_state_dict(model, {k: v.numpy() for k, v in tnet.state_dict().items()})
     assert report.n_tensors == len(MOCK_LAYOUT) and report.dropped == ("stem.1.num_batches_tracked",)
     got = np.asarray(model(jnp.asarray(np.transpose(x, (0, 2, 3, 1)))))
@@ -101,7 +101,7 @@ def test_mock_matches_torch_forward():
 
 def test_values_land_transposed_and_round_trip():
     sd = random_state_dict(MOCK_LAYOUT)
-    model = MockNet(rngs=nnx.Rngs(0))
+    model = nnx.eval_shape(lambda: MockNet(rngs=nnx.Rngs(0)))
     load_state_dict(model, {"matcher." + k: v for k, v in sd.items()})
     np.testing.assert_array_equal(model.head[0].kernel[...], sd["head.0.weight"].T)
     np.testing.assert_array_equal(model.stem[0].kernel[...][2, 1, 0, 3], sd["stem.0.weight"][3, 0, 2, 1])
@@ -202,7 +202,7 @@ def test_backbone_fixture_stages(parity_dir):
 
     z = np.load(parity_dir / "onepose_small_weights.npz")
     sd = {k[3:]: z[k] for k in z.files if k.startswith("sd/backbone.")}
-    model = ResNetFPN(BackboneConfig(32, (32, 48, 64)), rngs=nnx.Rngs(0))
+    model = nnx.eval_shape(lambda: ResNetFPN(BackboneConfig(32, (32, 48, 64)), rngs=nnx.Rngs(0)))
     load_state_dict(model, strip_prefix(sd, "backbone."))
     fx = np.load(parity_dir / "onepose_small_backbone_internals.npz")
     x = model.conv1(jnp.asarray(_nhwc(fx["input/image"])))
@@ -252,11 +252,11 @@ def _fixture_model(parity_dir, name):
     if name == "onepose_small":
         from onepose_jax.nets.matcher import OnePosePlusMatcher
 
-        model = OnePosePlusMatcher(configs.matcher_config_from_reference(cfg), rngs=nnx.Rngs(0))
+        model = nnx.eval_shape(lambda: OnePosePlusMatcher(configs.matcher_config_from_reference(cfg), rngs=nnx.Rngs(0)))
     else:
         from onepose_jax.nets.loftr import LoFTR
 
-        model = LoFTR(configs.loftr_config_from_reference(cfg), rngs=nnx.Rngs(0))
+        model = nnx.eval_shape(lambda: LoFTR(configs.loftr_config_from_reference(cfg), rngs=nnx.Rngs(0)))
     sd = {"matcher." + k[3:]: z[k] for k in z.files if k.startswith("sd/")}
     assert detect_model_kind(sd) == {"loftr_small": "loftr_outdoor", "sfmloftr_small": "loftr_sfm",
                                      "onepose_small": "matcher"}[name]

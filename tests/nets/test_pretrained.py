@@ -15,7 +15,9 @@ from onepose_jax.nets.loftr import LoFTR
 @pytest.fixture
 def fake_weights(tmp_path, monkeypatch):
     """A tiny LoFTR saved as shipped weights 'toy' in a temporary weights folder."""
-    model = LoFTR(LOFTR_SFM_TINY, rngs=nnx.Rngs(5))
+    from ._load import numpy_init
+
+    model = numpy_init(LoFTR, LOFTR_SFM_TINY, seed=5)
     bn = model.backbone.bn1  # non-default statistics, so the test sees BatchStat being restored
     bn.mean.set_value(jnp.linspace(-1.0, 1.0, bn.mean.get_value().shape[0]))
     path = save_model(tmp_path / "toy", model, LOFTR_SFM_TINY, metadata={"note": "test"})
@@ -61,7 +63,7 @@ def test_the_shipped_tiny_sfm_loftr_loads_and_matches():
     from onepose_jax.data.homography import photo_gray
 
     img = jnp.asarray(photo_gray("camera")[100:228, 200:328])[None, :, :, None]  # a held-out photograph
-    out = model(img, img)
+    out = nnx.jit(lambda m, a, b: m(a, b))(model, img, img)  # one compile, not one per operation
     assert np.isfinite(np.asarray(out.conf_matrix)).all()
     # a trained matcher finds the identity on an image matched with itself (a random one finds few matches)
     v = np.asarray(out.valid)[0]
@@ -83,5 +85,6 @@ def test_the_shipped_tiny_matcher_loads_and_is_trained():
     b = np.asarray(loftr.backbone.conv1.kernel.get_value())
     assert a.shape == b.shape and 0 < np.abs(a - b).max() < np.abs(b).max()  # moved from its start, not replaced
     kp = jnp.asarray(np.random.default_rng(0).uniform(-0.05, 0.05, (1, 64, 3)), jnp.float32)
-    out = model(jnp.full((1, 64, 64, 1), 0.5), kp, jnp.ones((1, 64, 96)), jnp.ones((1, 64, 32)))
+    out = nnx.jit(lambda m, *a: m(*a))(model, jnp.full((1, 64, 64, 1), 0.5), kp, jnp.ones((1, 64, 96)),
+                                       jnp.ones((1, 64, 32)))
     assert np.isfinite(np.asarray(out.conf_matrix)).all()

@@ -5,6 +5,7 @@ Run as a script (`python test_loftr_task.py`, XLA_FLAGS forcing 4 host devices) 
 and gradients of one batch on 1 and on 4 devices and prints them as JSON.
 """
 
+import dataclasses
 import json
 import os
 import shutil
@@ -84,9 +85,12 @@ def test_loss_falls_on_a_fixed_batch(tmp_path):
 def _cli(workdir, *extra):
     from onepose_jax.cli.train import run
 
-    return run(["loftr", "--workdir", str(workdir), "--task.size", str(SIZE), "--task.num-fine", "8",
-                "--task.length", "16", "--task.val-homography", "2", "--max-steps", "4", "--ckpt-every", "2",
-                "--val-every", "4", "--log-every", "1", "--batch-size", "2", "--no-tensorboard",
+    # the task and optimiser of test_loss_falls_on_a_fixed_batch: the same step program, read from the persistent
+    # compilation cache (tests/conftest.py) instead of compiled again
+    return run(["loftr", "--workdir", str(workdir), "--task.size", str(SIZE), "--task.num-fine", "16",
+                "--lr", "2e-3", "--schedule", "constant", "--warmup-steps", "0", "--clip-norm", "0.5",
+                "--accum-steps", "1", "--task.length", "16", "--task.val-homography", "2", "--max-steps", "4",
+                "--ckpt-every", "2", "--val-every", "4", "--log-every", "1", "--batch-size", "2", "--no-tensorboard",
                 "--no-async-checkpointing", *extra])
 
 
@@ -135,6 +139,12 @@ def test_cli_trains_resumes_and_exports(tmp_path):
 # sharding bug does (a missing all-reduce, per-device BatchNorm statistics, a mean over the local instead of
 # the global batch, a shard loaded twice: relative errors of 1e-3 to 1; the test checks the last one).
 FOUR_DEVICE_RTOL = float(np.sqrt(np.finfo(np.float64).eps))
+# The network of the comparison: the tiny SfM LoFTR with one self and one cross coarse layer instead of two of
+# each. Every part that sharding can break is still there (BatchNorm batch statistics in the backbone, the
+# coarse transformer's both streams, the dual softmax and focal loss over the sharded batch, the fine stage's
+# gathered windows); the repeated layers only lengthen the float64 compiles of both programs.
+FOUR_DEVICE_NET = dataclasses.replace(LOFTR_SFM_TINY, coarse=dataclasses.replace(
+    LOFTR_SFM_TINY.coarse, layer_names=("self", "cross")))
 
 
 def _value_and_grads(graphdef, loss_fn):
@@ -166,7 +176,7 @@ def _four_device_script() -> dict:
     host = _as_float64(_pairs(4, seed=1))
     # the same shard loaded twice (what a wrong batch slice does): must be far outside the tolerance
     dup = jax.tree.map(lambda a: np.concatenate([a[:3], a[:1]]), host)
-    model = numpy_init(LoFTR, LOFTR_SFM_TINY)
+    model = numpy_init(LoFTR, FOUR_DEVICE_NET)
     model.train()
     graphdef, params, rest = split_model(model)
     params, rest = _as_float64(params), _as_float64(rest)

@@ -313,11 +313,15 @@ def test_cli_trains_the_matcher(capture, saved_model, tmp_path, capsys):
     from onepose_jax.cli.train import run
 
     work = tmp_path / "m"
-    argv = ["matcher", "--workdir", str(work), "--task.captures", str(capture), "--task.loftr", "random",
-            "--task.size", str(S), "--task.grid-stride", "8", "--task.max-points", "128", "--task.num-fine", "8",
-            "--batch-size", "2", "--max-steps", "2", "--ckpt-every", "1", "--log-every", "1", "--no-tensorboard",
-            "--no-async-checkpointing", "--task.val-captures", str(capture), "--task.val-frames", "2",
-            "--val-every", "2"]
+    # TASK and the optimiser of test_matcher_loss_falls_on_a_fixed_batch: the same step program, so this run
+    # reads it from the persistent compilation cache (tests/conftest.py) instead of compiling it again
+    same_step = ["--task.captures", str(capture), "--task.loftr", "random", "--task.size", str(S),
+                 "--task.grid-stride", "8", "--task.max-points", "128", "--task.num-fine", "16", "--task.no-warp",
+                 "--lr", "7e-4", "--schedule", "constant", "--clip-norm", "0.5", "--accum-steps", "1",
+                 "--batch-size", "2"]
+    argv = ["matcher", "--workdir", str(work), *same_step, "--max-steps", "2", "--ckpt-every", "1", "--log-every",
+            "1", "--no-tensorboard", "--no-async-checkpointing", "--task.val-captures", str(capture),
+            "--task.val-frames", "2", "--val-every", "2"]
     assert run(argv) == 0
     lines = [json.loads(s) for s in (work / "metrics.jsonl").read_text().splitlines()]
     assert [ln["step"] for ln in lines if "loss" in ln] == [1, 2]
@@ -332,11 +336,8 @@ def test_cli_trains_the_matcher(capture, saved_model, tmp_path, capsys):
     assert run(["export", "--workdir", str(work), "--out", str(tmp_path / "best")]) == 0
     # a new run started from the exported matcher (--init): it records where it started
     more = tmp_path / "more"
-    assert run(["matcher", "--workdir", str(more), "--init", str(tmp_path / "best"), "--task.captures", str(capture),
-                "--task.loftr", "random", "--task.size", str(S), "--task.grid-stride", "8", "--task.max-points", "128",
-                "--task.num-fine", "8", "--batch-size", "2", "--max-steps", "2", "--log-every", "1",
-                "--no-tensorboard", "--no-async-checkpointing"]) == 0  # the first run's step program (its lr
-    # schedule spans --max-steps): compiled once, then read from the persistent compilation cache
+    assert run(["matcher", "--workdir", str(more), "--init", str(tmp_path / "best"), *same_step, "--max-steps", "2",
+                "--log-every", "1", "--no-tensorboard", "--no-async-checkpointing"]) == 0  # the same step program
     assert json.loads((more / "config.json").read_text())["extra"]["init"] == str(tmp_path / "best")
     # the exported matcher through `onepose evaluate-matcher` (the held-out figures' command)
     from onepose_jax.cli.main import main
