@@ -108,7 +108,7 @@ def test_backbone_parity(parity_dir, name, rf):
 def test_backbone_internals_parity(parity_dir):
     model = _backbone_from_fixture(parity_dir, "onepose_small", _onepose_rf)
     fx = Fixture(parity_dir / "onepose_small_backbone_internals.npz")
-    out = model.internals(jnp.asarray(nchw_to_nhwc(fx["input/image"])))
+    out = nnx.jit(lambda m, x: m.internals(x))(model, jnp.asarray(nchw_to_nhwc(fx["input/image"])))  # one compile
     for name in ("conv1", "bn1", "layer1", "layer2", "layer3", "layer2_outconv", "layer2_outconv2", "layer1_outconv"):
         fx.check(f"backbone.{name}#0.0", out[name], nchw_to_nhwc)
     fx.check("backbone#0.0", out["coarse"], nchw_to_nhwc)

@@ -231,9 +231,9 @@ def test_batched_and_vmapped_agree():
     rng = np.random.default_rng(9)
     w = jnp.asarray(rng.normal(size=(6, 3)), jnp.float32)
     np.testing.assert_allclose(
-        np.asarray(g.axis_angle_to_matrix(w)), np.asarray(jax.vmap(g.axis_angle_to_matrix)(w)), atol=1e-7
+        np.asarray(jax.jit(g.axis_angle_to_matrix)(w)), np.asarray(jax.vmap(g.axis_angle_to_matrix)(w)), atol=1e-7
     )
-    R = g.axis_angle_to_matrix(w)
+    R = jax.jit(g.axis_angle_to_matrix)(w)
     np.testing.assert_allclose(
         np.asarray(jax.jit(g.matrix_to_axis_angle)(R)),
         np.asarray(jax.vmap(g.matrix_to_axis_angle)(R)),

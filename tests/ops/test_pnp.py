@@ -118,22 +118,25 @@ def test_refined_pose_is_differentiable_in_keypoints_and_points():
             Tr, _ = refine_pose(T0, X3, x2, Kj, config=cfg)
             return jnp.concatenate([Tr[:3, :3].reshape(-1), 10.0 * Tr[:3, 3]])
 
-        jx, jX = jax.jacobian(f, argnums=(0, 1))(x, X)
+        # jitted: one program for the 12 solves of the differences and one for the Jacobian (eagerly, each call
+        # would compile every operation around the solver again)
+        jx, jX = (np.asarray(j) for j in jax.jit(jax.jacobian(f, argnums=(0, 1)))(x, X))
+        f_jit = jax.jit(f)
         # steps: far above the solve's precision (about 1e-12) and far below the scale of each input (pixels,
         # metres of a 16 cm object), so central differences are good to about 1e-6 relative
         for arg, jac, eps in ((0, jx, 1e-3), (1, jX, 1e-5)):
-            base = (x, X)[arg]
+            base = np.asarray((x, X)[arg])
             for idx in [(0, 0), (5, 1), (11, arg)]:
-                e = jnp.zeros_like(base).at[idx].set(eps)
+                e = np.zeros_like(base)
+                e[idx] = eps
                 args_p = [x, X]
                 args_m = [x, X]
-                args_p[arg] = base + e
-                args_m[arg] = base - e
-                fd = (f(*args_p) - f(*args_m)) / (2 * eps)
+                args_p[arg] = jnp.asarray(base + e)
+                args_m[arg] = jnp.asarray(base - e)
+                fd = (np.asarray(f_jit(*args_p)) - np.asarray(f_jit(*args_m))) / (2 * eps)
                 # to 1e-5 of the column's scale (the differences are good to about 1e-6): a dropped derivative
                 # path or a wrong sign is off by the entry itself
-                np.testing.assert_allclose(np.asarray(jac[(slice(None), *idx)]), np.asarray(fd), rtol=1e-4,
-                                           atol=1e-5 * float(jnp.abs(fd).max()))
-        assert float(jnp.abs(jx).max()) > 1e-6  # not a vanishing gradient
+                np.testing.assert_allclose(jac[(slice(None), *idx)], fd, rtol=1e-4, atol=1e-5 * float(np.abs(fd).max()))
+        assert float(np.abs(jx).max()) > 1e-6  # not a vanishing gradient
     finally:
         jax.config.update("jax_enable_x64", False)

@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from flax import nnx
 from onepose_jax.cli.main import main
 from onepose_jax.data.onepose import read_box
 from onepose_jax.sfm.object_model import ObjectModel
@@ -262,8 +263,9 @@ def test_cached_backbone_coarse_matching_equals_matching_pair_by_pair(small_capt
     loftr, _ = load_loftr()
     pairs = np.array([[0, 1], [1, 0], [2, 4], [5, 6], [7, 3]])
     cached = coarse_match_pairs(loftr, backbone_maps(loftr, cap.images, chunk=3), pairs, None, batch=2)
+    match = nnx.jit(lambda net, a, b: net.match_coarse_only(a, b))  # one compile for the five pairs
     for (i, j), got in zip(pairs, cached, strict=True):
-        m = loftr.match_coarse_only(jnp.asarray(cap.images[i][None, ..., None]), jnp.asarray(cap.images[j][None, ..., None]))
+        m = match(loftr, jnp.asarray(cap.images[i][None, ..., None]), jnp.asarray(cap.images[j][None, ..., None]))
         v = np.asarray(m.valid[0])
         want = np.c_[np.asarray(m.mkpts0_c[0])[v], np.asarray(m.mkpts1_c[0])[v], np.asarray(m.mconf[0])[v]]
         # the same cells matched (the backbone of one image alone or beside another differs only in float32
