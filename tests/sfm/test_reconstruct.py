@@ -289,20 +289,24 @@ def test_refine_from_cached_maps_equals_refine_mode(small_capture):
     k0 = jnp.asarray(rng.integers(0, 16, (1, 40, 2)) * 8 + 0.5, jnp.float32)
     k1 = jnp.asarray(np.clip(np.asarray(k0) + rng.integers(-1, 2, (1, 40, 2)) * 8, 0.5, 120.5), jnp.float32)
     a, b = cap.images[2][None, ..., None], cap.images[3][None, ..., None]
-    want = loftr.refine(jnp.asarray(a), jnp.asarray(b), k0, k1)
+    # jitted, as the SfM runs them (eagerly each call would compile every operation on its own)
+    refine_features = nnx.jit(lambda net, feats, p0, p1: net.refine_features(feats, p0, p1))
+    want = nnx.jit(lambda net, *args: net.refine(*args))(loftr, jnp.asarray(a), jnp.asarray(b), k0, k1)
     c, f = backbone_maps(loftr, cap.images[[2, 3]])
-    got = loftr.refine_features(BackboneFeatures(*(jnp.asarray(x) for x in (c[:1], c[1:], f[:1], f[1:]))), k0, k1)
+    got = refine_features(loftr, BackboneFeatures(*(jnp.asarray(x) for x in (c[:1], c[1:], f[:1], f[1:]))), k0, k1)
     np.testing.assert_array_equal(np.asarray(got.mkpts0_f), np.asarray(want.mkpts0_f))
     # one image's backbone alone or in a batch of two: float32 round-off only (offsets are in pixels)
     np.testing.assert_allclose(np.asarray(got.mkpts1_f), np.asarray(want.mkpts1_f), rtol=0, atol=1e-3)
     # the SfM's path: rows of two pairs (2 -> 3 and 3 -> 1) in one call on the stack of four images' fine maps;
     # a row refined in the wrong image or at the wrong cell would be off by pixels
     c4, f4 = backbone_maps(loftr, cap.images[:4])
-    other = loftr.refine_features(BackboneFeatures(*(jnp.asarray(x) for x in (c4[3:4], c4[1:2], f4[3:4], f4[1:2]))),
-                                  k1, k0)
+    other = refine_features(loftr, BackboneFeatures(*(jnp.asarray(x) for x in (c4[3:4], c4[1:2], f4[3:4], f4[1:2]))),
+                            k1, k0)
     i0, i1 = np.repeat([2, 3], 40).astype(np.int32), np.repeat([3, 1], 40).astype(np.int32)
-    stacked = loftr.refine_stacked(jnp.asarray(f4), c4.shape[1:3], jnp.asarray(i0), jnp.concatenate([k0[0], k1[0]]),
-                                   jnp.asarray(i1), jnp.concatenate([k1[0], k0[0]]))
+    grid = c4.shape[1:3]
+    stacked = nnx.jit(lambda net, *args: net.refine_stacked(args[0], grid, *args[1:]))(
+        loftr, jnp.asarray(f4), jnp.asarray(i0), jnp.concatenate([k0[0], k1[0]]), jnp.asarray(i1),
+        jnp.concatenate([k1[0], k0[0]]))
     np.testing.assert_allclose(np.asarray(stacked), np.concatenate([got.mkpts1_f[0], other.mkpts1_f[0]]), rtol=0,
                                atol=1e-3)
     assert np.abs(np.asarray(stacked)[:40] - np.asarray(k1[0])).max() > 0.01  # the rows did move

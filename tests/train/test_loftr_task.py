@@ -1,8 +1,8 @@
 """LoFTR training task: GT sampling, the loss falls on a fixed batch, `onepose train loftr` runs, resumes and
 exports, and 4 forced CPU devices give the one-device loss and gradients.
 
-Run as a script (`python test_loftr_task.py`, XLA_FLAGS forcing 4 host devices) this file computes the loss
-and gradients of one batch on 1 and on 4 devices and prints them as JSON.
+Run as a script (`python test_loftr_task.py GRADS.npz`, XLA_FLAGS forcing 4 host devices) this file computes the
+loss and gradients of one batch on 1 and on 4 devices, prints the losses as JSON and saves the gradients.
 """
 
 import dataclasses
@@ -163,7 +163,9 @@ def _as_float64(tree):
                         else np.asarray(a), tree)
 
 
-def _four_device_script() -> dict:
+def _four_device_script(grads_path: str) -> dict:
+    """The three runs' loss, terms, dtypes and batch devices; their gradients go to `grads_path` (npz: 3 x 1M
+    float64 values, which as JSON text took seconds to print and parse)."""
     from onepose_jax.train import parallel
     from onepose_jax.train.step import split_model
 
@@ -190,9 +192,10 @@ def _four_device_script() -> dict:
         (loss, terms), grads = value_and_grads(p, r, batch)
         leaves = jax.tree.leaves(grads)
         out[name] = {"loss": float(loss), "terms": {k: float(v) for k, v in terms.items()},
-                     "grads": [np.asarray(g).ravel().tolist() for g in leaves],
+                     "grads": [np.asarray(g).ravel() for g in leaves],
                      "dtypes": sorted({str(g.dtype) for g in leaves} | {str(loss.dtype)}),
                      "batch_devices": len(jax.tree.leaves(batch)[0].sharding.device_set)}
+    np.savez(grads_path, **{f"{name}/{i}": g for name, o in out.items() for i, g in enumerate(o.pop("grads"))})
     return out
 
 
@@ -209,15 +212,19 @@ def _worst_excess(ref: dict, other: dict) -> tuple[float, str]:
 
 
 @pytest.mark.slow
-def test_four_devices_match_one_device():
+def test_four_devices_match_one_device(tmp_path):
     """4 forced CPU devices give the 1-device loss, terms and gradients, in float64 to sqrt(eps64) relative (see
     FOUR_DEVICE_RTOL: float64 keeps reduction-order rounding 5e5-fold below it on any instruction set); the
     same program fed a batch with one shard duplicated is rejected by a factor of 1e8."""
     env = {**os.environ, "JAX_PLATFORMS": "cpu",
            "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()}
-    proc = subprocess.run([sys.executable, __file__], env=env, capture_output=True, text=True, timeout=600)
+    grads = tmp_path / "grads.npz"
+    proc = subprocess.run([sys.executable, __file__, str(grads)], env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     res = json.loads(proc.stdout.strip().splitlines()[-1])
+    with np.load(grads) as z:
+        for name, run in res.items():
+            run["grads"] = [z[f"{name}/{i}"] for i in range(sum(k.startswith(f"{name}/") for k in z.files))]
     one, four, dup = res["one"], res["four"], res["four_dup"]
     assert one["batch_devices"] == 1 and four["batch_devices"] == 4
     assert one["dtypes"] == four["dtypes"] == ["float64"], (one["dtypes"], four["dtypes"])
@@ -232,4 +239,4 @@ def test_four_devices_match_one_device():
 
 if __name__ == "__main__":
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))  # for tests.*
-    print(json.dumps(_four_device_script()))
+    print(json.dumps(_four_device_script(sys.argv[1])))
