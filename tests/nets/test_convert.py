@@ -275,7 +275,9 @@ def test_loftr_fixture_stages(parity_dir, name):
     co = np.load(parity_dir / f"{name}_coarse.npz")
     c, f = _nhwc(bb["backbone#0.0"]), _nhwc(bb["backbone#0.1"])
     feats = BackboneFeatures(c[:1], c[1:], f[:1], f[1:])
-    stage = model.loftr_coarse(model.position_encoded(feats.coarse0), model.position_encoded(feats.coarse1))
+    # each stage jitted: one compile instead of one per operation
+    stage = nnx.jit(lambda m, a, b: m.loftr_coarse(m.position_encoded(a), m.position_encoded(b)))(
+        model, feats.coarse0, feats.coarse1)
     _close(co, "loftr_coarse#0.0", stage[0])
     _close(co, "loftr_coarse#0.1", stage[1])
     run = "thr0.2" if name == "loftr_small" else "refine"
@@ -283,11 +285,11 @@ def test_loftr_fixture_stages(parity_dir, name):
     win0, win1 = fine[f"{run}/fine_preprocess#0.0"], fine[f"{run}/fine_preprocess#0.1"]
     if name == "loftr_small":
         ids0, ids1 = fine[f"{run}/data/i_ids"][None], fine[f"{run}/data/j_ids"][None]
-        w0, w1 = model.fine_preprocess(f[:1], f[1:], ids0, ids1, c.shape[2], c.shape[2],
-                                       co["loftr_coarse#0.0"], co["loftr_coarse#0.1"])
+        w0, w1 = nnx.jit(lambda m, *a: m.fine_preprocess(a[0], a[1], a[2], a[3], c.shape[2], c.shape[2], a[4], a[5]))(
+            model, f[:1], f[1:], ids0, ids1, co["loftr_coarse#0.0"], co["loftr_coarse#0.1"])
         _close(fine, f"{run}/fine_preprocess#0.0", w0[0])
         _close(fine, f"{run}/fine_preprocess#0.1", w1[0])
-    out0, out1 = model.loftr_fine(jnp.asarray(win0), jnp.asarray(win1))
+    out0, out1 = nnx.jit(lambda m, a, b: m.loftr_fine(a, b))(model, jnp.asarray(win0), jnp.asarray(win1))
     _close(fine, f"{run}/loftr_fine#0.0", out0)
     _close(fine, f"{run}/loftr_fine#0.1", out1)
 
@@ -297,7 +299,7 @@ def test_matcher_fixture_stages(parity_dir):
     bb = np.load(parity_dir / "onepose_small_backbone.npz")
     co = np.load(parity_dir / "onepose_small_coarse.npz")
     mt = np.load(parity_dir / "onepose_small_match.npz")
-    enc = model.kpt_3d_pos_encoding(jnp.asarray(co["aux/kpts3d_normalized"]))
+    enc = nnx.jit(lambda m, x: m.kpt_3d_pos_encoding(x))(model, jnp.asarray(co["aux/kpts3d_normalized"]))
     _close(co, "kpt_3d_pos_encoding.encoder.9#0.0", enc)
     desc3d = np.transpose(co["kpt_3d_pos_encoding#0.0"], (0, 2, 1))  # descriptors + xyz encoding, [B, N, Cc]
     stage = nnx.jit(lambda m, c, d: m.coarse(c, d))(model, _nhwc(bb["backbone#0.0"]), desc3d)
@@ -305,6 +307,6 @@ def test_matcher_fixture_stages(parity_dir):
     _close(co, "loftr_coarse#0.1", stage[1])  # query stream
     win = mt["thr0.1/fine_preprocess#0.1"]
     tok = np.transpose(mt["thr0.1/fine_preprocess#0.0"], (0, 2, 1))
-    out_win, out_tok = model.loftr_fine(jnp.asarray(win), jnp.asarray(tok))
+    out_win, out_tok = nnx.jit(lambda m, a, b: m.loftr_fine(a, b))(model, jnp.asarray(win), jnp.asarray(tok))
     _close(mt, "thr0.1/loftr_fine#0.1", out_win)
     _close(mt, "thr0.1/loftr_fine#0.0", out_tok)
