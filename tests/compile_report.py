@@ -74,7 +74,6 @@ def pytest_runtest_protocol(item, nextitem):
         f.write(json.dumps(row) + "\n")
 
 
-
 def summarise(rows: list[dict], top: int = 25) -> str:
     """The report's text: totals, the tests with most compile time, the most compiled programs."""
     compile_s = {r["test"]: sum(s for _, s in r["compiles"]) for r in rows}

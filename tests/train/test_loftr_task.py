@@ -26,6 +26,9 @@ from onepose_jax.train.loftr_task import LoftrTaskConfig, make_loftr_loss, sampl
 from onepose_jax.train.loop import Task, train
 
 SIZE = 64  # 8x8 coarse cells: tiny, but the GT, focal and fine paths are the real ones
+# the loss-falls test's task and optimiser; the CLI test passes the same (one step program for both)
+LOSS_TASK = LoftrTaskConfig(size=SIZE, num_fine=16)
+LOSS_OPTIM = OptimConfig(lr=2e-3, schedule="constant", clip_norm=0.5)
 
 
 def _pairs(n: int, seed: int = 0) -> dict:
@@ -54,9 +57,9 @@ def test_sample_gt_matches_draws_distinct_gt_cells():
 def test_loss_falls_on_a_fixed_batch(tmp_path):
     from ._fixed import FixedBatch  # here, not at the top: this file also runs as the 4-device script
 
-    cfg = LoftrTaskConfig(size=SIZE, num_fine=16)
+    cfg = LOSS_TASK
     batch = _pairs(2)
-    tcfg = TrainConfig(optim=OptimConfig(lr=2e-3, schedule="constant", clip_norm=0.5), batch_size=2, max_steps=30,
+    tcfg = TrainConfig(optim=LOSS_OPTIM, batch_size=2, max_steps=30,
                        workdir=str(tmp_path / "run"), log_every=1, ckpt_every=1000, progress=False, tensorboard=False,
                        async_checkpointing=False)
     model = LoFTR(LOFTR_SFM_TINY, rngs=nnx.Rngs(0))
@@ -85,13 +88,14 @@ def test_loss_falls_on_a_fixed_batch(tmp_path):
 def _cli(workdir, *extra):
     from onepose_jax.cli.train import run
 
+    from ._fixed import optimiser_flags
+
     # the task and optimiser of test_loss_falls_on_a_fixed_batch: the same step program, read from the persistent
     # compilation cache (tests/conftest.py) instead of compiled again
-    return run(["loftr", "--workdir", str(workdir), "--task.size", str(SIZE), "--task.num-fine", "16",
-                "--lr", "2e-3", "--schedule", "constant", "--warmup-steps", "0", "--clip-norm", "0.5",
-                "--accum-steps", "1", "--task.length", "16", "--task.val-homography", "2", "--max-steps", "4",
-                "--ckpt-every", "2", "--val-every", "4", "--log-every", "1", "--batch-size", "2", "--no-tensorboard",
-                "--no-async-checkpointing", *extra])
+    return run(["loftr", "--workdir", str(workdir), "--task.size", str(LOSS_TASK.size), "--task.num-fine",
+                str(LOSS_TASK.num_fine), *optimiser_flags(LOSS_OPTIM, batch_size=2), "--task.length", "16",
+                "--task.val-homography", "2", "--max-steps", "4", "--ckpt-every", "2", "--val-every", "4",
+                "--log-every", "1", "--no-tensorboard", "--no-async-checkpointing", *extra])
 
 
 @pytest.mark.slow

@@ -21,7 +21,7 @@ from onepose_jax.train.matcher_task import (
 )
 from onepose_jax.train.supervision_3d import Supervision3DConfig, supervision_3d
 
-from ._fixed import FixedBatch
+from ._fixed import FixedBatch, optimiser_flags
 
 S = 64
 
@@ -243,6 +243,8 @@ def test_a_model_of_another_capture_is_refused(capture, saved_model, tmp_path, u
 # entries the untrained dual softmax leaves above the focal loss's clamp, which float32 rounding decides
 # (to 2.2 or to 5.2 from 6.7, with and without FMA).
 MATCHER_STEPS = 30
+# the loss-falls test's optimiser (a low lr, see there); test_cli_trains_the_matcher passes the same
+LOSS_OPTIM = OptimConfig(lr=7e-4, schedule="constant", clip_norm=0.5)
 FOCAL_CLAMP = 1e-6  # ops.losses.focal_loss clamps conf to [1e-6, 1 - 1e-6]
 # working runs reach 0.03 to 0.05 x their start; lr 1e-9 stays at 0.78 x (the GT subset varies), ascent 3.7 x
 FINE_FRACTION = 0.2
@@ -267,7 +269,7 @@ def test_matcher_loss_falls_on_a_fixed_batch(capture, tmp_path):
                                   np.asarray(loftr.backbone.conv1.kernel.get_value()))
     # a low lr: the untrained dual softmax is saturated (GT entries below the 1e-6 clamp have no gradient),
     # and larger steps sharpen it further before the coarse loss can fall (docs/training.md)
-    tcfg = TrainConfig(optim=OptimConfig(lr=7e-4, schedule="constant", clip_norm=0.5), batch_size=2,
+    tcfg = TrainConfig(optim=LOSS_OPTIM, batch_size=2,
                        max_steps=MATCHER_STEPS, workdir=str(tmp_path / "run"), log_every=1, ckpt_every=1000,
                        progress=False, tensorboard=False, async_checkpointing=False)
     train(model, Task(make_matcher_loss(TASK), FixedBatch(batch)), tcfg)
@@ -315,10 +317,11 @@ def test_cli_trains_the_matcher(capture, saved_model, tmp_path, capsys):
     work = tmp_path / "m"
     # TASK and the optimiser of test_matcher_loss_falls_on_a_fixed_batch: the same step program, so this run
     # reads it from the persistent compilation cache (tests/conftest.py) instead of compiling it again
-    same_step = ["--task.captures", str(capture), "--task.loftr", "random", "--task.size", str(S),
-                 "--task.grid-stride", "8", "--task.max-points", "128", "--task.num-fine", "16", "--task.no-warp",
-                 "--lr", "7e-4", "--schedule", "constant", "--clip-norm", "0.5", "--accum-steps", "1",
-                 "--batch-size", "2"]
+    assert not TASK.warp
+    same_step = ["--task.captures", str(capture), "--task.loftr", TASK.loftr, "--task.size", str(TASK.size),
+                 "--task.ref-every", str(TASK.ref_every), "--task.grid-stride", str(TASK.grid_stride),
+                 "--task.max-points", str(TASK.max_points), "--task.num-fine", str(TASK.num_fine), "--task.no-warp",
+                 *optimiser_flags(LOSS_OPTIM, batch_size=2)]
     argv = ["matcher", "--workdir", str(work), *same_step, "--max-steps", "2", "--ckpt-every", "1", "--log-every",
             "1", "--no-tensorboard", "--no-async-checkpointing", "--task.val-captures", str(capture),
             "--task.val-frames", "2", "--val-every", "2"]
