@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 from onepose_jax.nets.configs import CoarseMatchingConfig
-from onepose_jax.ops.matching import dual_softmax, extract_matches, mutual_nearest, similarity
+from onepose_jax.ops.matching import dual_softmax, mutual_matches, similarity
 
 
 class MatchIds(NamedTuple):
@@ -40,9 +40,8 @@ def select_matches(
     compiled forward serves every threshold).
     """
     thr = cfg.thr if thr is None else thr
-    mask = mutual_nearest(conf, thr, eligible0, eligible1)
     k = cfg.max_matches or min(conf.shape[-2], conf.shape[-1])
-    m = jax.vmap(lambda a, c: extract_matches(a, c, k))(mask, conf)
+    m = mutual_matches(conf, thr, eligible0, eligible1, k)
     return MatchIds(m.i_ids, m.j_ids, m.mconf, m.valid, m.num)
 
 

@@ -161,3 +161,70 @@ def extract_matches(mask: Bool[ArrayLike, "L S"], conf: Float[ArrayLike, "L S"],
     j_ids = jnp.where(valid, j_all[i_ids], 0)
     mconf = jnp.where(valid, conf[i_ids, j_ids], jnp.zeros((), conf.dtype))
     return Matches(i_ids=i_ids, j_ids=j_ids, mconf=mconf, valid=valid, num=num)
+
+
+def _row_matches(conf, thr, valid0, valid1):
+    """Each row's match as (has bool [*B, L], j int32 [*B, L], conf at (i, j) [*B, L]) from the row's first maximum,
+    and whether some row's maximum above `thr` is tied (then the first maximum may not be the match)."""
+    row_max = conf.max(axis=-1)
+    col_max = conf.max(axis=-2)
+    j = jnp.argmax(conf, axis=-1).astype(jnp.int32)
+    c = jnp.take_along_axis(conf, j[..., None], axis=-1)[..., 0]
+    has = (c > thr) & (c == jnp.take_along_axis(col_max, j, axis=-1))
+    if valid0 is not None:
+        has = has & valid0
+    if valid1 is not None:
+        has = has & jnp.take_along_axis(valid1, j, axis=-1)
+    # a tied maximum: the last maximum is not the first (reversed argmax, which fuses into the reduction loop;
+    # counting the equal entries would write an [*B, L, S] integer array first)
+    j_last = conf.shape[-1] - 1 - jnp.argmax(conf[..., ::-1], axis=-1).astype(jnp.int32)
+    tied = (j_last != j) & (row_max > thr)
+    return has, j, c, tied.any()
+
+
+@functools.partial(jax.jit, inline=True, static_argnames=('max_matches',))
+def mutual_matches(
+    conf: Float[ArrayLike, "*B L S"],
+    thr: float | Float[ArrayLike, ""],
+    valid0: Bool[ArrayLike, "*B L"] | None,
+    valid1: Bool[ArrayLike, "*B S"] | None,
+    max_matches: int,
+) -> Matches:
+    """`extract_matches(mutual_nearest(conf, thr, valid0, valid1), conf, max_matches)` over a batch, without the
+    `[*B, L, S]` mask: the same matches, exactly, at a fraction of the memory traffic.
+
+    A row's entries that pass `mutual_nearest` are its maxima that are also column maxima, above `thr`, with
+    both sides valid; `extract_matches` keeps the first. Where the row maximum is unique that is its first
+    maximum (`argmax`), checked against the column maximum, the threshold and the masks: vectors of length L
+    and S instead of three L x S arrays. Where some row's maximum above `thr` is tied (equal float32 values:
+    rare, but they happen with saturated or repeated features), the whole batch takes the mask path instead.
+    Returns `Matches` with a leading batch shape `*B`.
+    """
+    _check_matrix(conf, "conf")
+    _check_side_mask(valid0, conf.shape[:-1], "valid0")
+    _check_side_mask(valid1, conf.shape[:-2] + conf.shape[-1:], "valid1")
+    if not isinstance(max_matches, (int, np.integer)) or max_matches <= 0:
+        raise ValueError(f"max_matches must be a positive int (a static size), got {max_matches!r}")
+    conf = jnp.asarray(conf)
+    has, j, c, tied = _row_matches(conf, thr, valid0, valid1)
+
+    def from_mask(_):
+        mask = mutual_nearest(conf, thr, valid0, valid1)
+        return mask.any(axis=-1), jnp.argmax(mask, axis=-1).astype(jnp.int32)
+
+    has, j = jax.lax.cond(tied, from_mask, lambda _: (has, j), None)
+
+    def compact(has, j, conf_row):
+        num = has.sum().astype(jnp.int32)
+        (i_ids,) = jnp.nonzero(has, size=max_matches, fill_value=0)
+        i_ids = i_ids.astype(jnp.int32)
+        valid = jnp.arange(max_matches) < num
+        j_ids = jnp.where(valid, j[i_ids], 0)
+        mconf = jnp.where(valid, conf_row[i_ids, j_ids], jnp.zeros((), conf_row.dtype))
+        return Matches(i_ids=i_ids, j_ids=j_ids, mconf=mconf, valid=valid, num=num)
+
+    batch = conf.shape[:-2]
+    flat = compact
+    for _ in batch:
+        flat = jax.vmap(flat)
+    return flat(has, j, conf)

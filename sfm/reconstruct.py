@@ -191,6 +191,25 @@ def _bar(total: int, desc: str, enabled: bool):
     return tqdm(total=total, desc=desc, disable=not enabled, leave=False)
 
 
+@functools.cache
+def _jitted_coarse():
+    """The two programs of `coarse_match_pairs`, built once per process (a jit made per call would trace and
+    compile again on every call: every object of an evaluation, every repeat of a benchmark)."""
+    from flax import nnx
+
+    @nnx.jit
+    def tokens(model, coarse):
+        return model.coarse_tokens(coarse)
+
+    @functools.partial(nnx.jit, static_argnames=("shapes",))
+    def match(model, t0, t1, thr, shapes):
+        stage = model.coarse_from_tokens(t0, t1)
+        m = model.match_coarse(stage.conf_matrix, shapes, thr=thr)  # reads only the maps' shapes
+        return m.mkpts0_c, m.mkpts1_c, m.mconf, m.valid
+
+    return tokens, match
+
+
 def coarse_match_pairs(loftr, maps: tuple[np.ndarray, np.ndarray], pairs: np.ndarray, thr: float | None,
                        progress: bool = False, batch: int = 4) -> list[np.ndarray]:
     """Coarse-only LoFTR matches [M, 5] (x0, y0, x1, y1, conf: grid points 8 (i % w, i // w), as the
@@ -204,7 +223,6 @@ def coarse_match_pairs(loftr, maps: tuple[np.ndarray, np.ndarray], pairs: np.nda
     """
     import jax
     import jax.numpy as jnp
-    from flax import nnx
     from onepose_jax.nets.loftr import BackboneFeatures
 
     coarse_all, fine_all = maps
@@ -212,16 +230,7 @@ def coarse_match_pairs(loftr, maps: tuple[np.ndarray, np.ndarray], pairs: np.nda
     shapes = BackboneFeatures(*(jax.ShapeDtypeStruct((batch,) + m.shape[1:], m.dtype)
                                 for m in (coarse_all, coarse_all, fine_all, fine_all)))
 
-    @nnx.jit
-    def tokens(model, coarse):
-        return model.coarse_tokens(coarse)
-
-    @nnx.jit
-    def match(model, t0, t1, thr_):
-        stage = model.coarse_from_tokens(t0, t1)
-        m = model.match_coarse(stage.conf_matrix, shapes, thr=thr_)
-        return m.mkpts0_c, m.mkpts1_c, m.mconf, m.valid
-
+    tokens, match = _jitted_coarse()
     loftr.eval()
     thr_ = jnp.float32(loftr.config.match_coarse.thr if thr is None else thr)
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
@@ -240,7 +249,7 @@ def coarse_match_pairs(loftr, maps: tuple[np.ndarray, np.ndarray], pairs: np.nda
             chunk = pairs[start:start + batch]
             padded = np.concatenate([chunk, np.repeat(chunk[-1:], batch - len(chunk), 0)])
             k0, k1, conf, valid = (np.asarray(a) for a in match(
-                loftr, tok[pos[padded[:, 0]]], tok[pos[padded[:, 1]]], thr_))
+                loftr, tok[pos[padded[:, 0]]], tok[pos[padded[:, 1]]], thr_, shapes))
             for b in range(len(chunk)):
                 v = valid[b]
                 out.append(np.c_[k0[b][v], k1[b][v], conf[b][v]].astype(np.float64))

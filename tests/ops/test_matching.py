@@ -9,9 +9,11 @@ from hypothesis import strategies as st
 from onepose_jax.ops.attention import masked_softmax
 from onepose_jax.ops.matching import (
     Matches,
+    _row_matches,
     border_mask,
     dual_softmax,
     extract_matches,
+    mutual_matches,
     mutual_nearest,
     similarity,
 )
@@ -240,3 +242,40 @@ def test_mutual_nearest_properties(sim, m, thr, ties):
     i_ids = np.asarray(res.i_ids[:num])
     assert np.all(np.diff(i_ids) > 0)
     assert np.all(mask[i_ids, np.asarray(res.j_ids[:num])])
+
+
+@jax.jit
+def _both_extractions(conf, thr, v0, v1):
+    """mutual_matches on a batch of two, and extract_matches of mutual_nearest's mask per element."""
+    fast = mutual_matches(conf, thr, v0, v1, L)
+    slow = jax.vmap(lambda c, a, b: extract_matches(mutual_nearest(c, thr, a, b), c, L))(conf, v0, v1)
+    return fast, slow, _row_matches(conf, thr, v0, v1)
+
+
+@settings(max_examples=40, deadline=None)
+@given(sim=_sim, m=_mask, thr=st.floats(0.0, 0.5), ties=st.booleans())
+def test_mutual_matches_equal_the_mask_path(sim, m, thr, ties):
+    """The vector path gives extract_matches(mutual_nearest(...)) exactly: with distinct values from the row's
+    first maximum, and with tied row maxima above thr (coarse logits: likely) by falling back to the mask.
+    Catches a wrong tie rule, a missing column-maximum or mask check, or an off-by-one in the compaction."""
+    if ties:
+        sim = np.round(sim / 10).astype(np.float32)
+    conf = np.asarray(dual_softmax(jnp.asarray(np.stack([sim, sim[::-1]]))))
+    v0, v1 = np.stack([m[:L], m[:L][::-1]]), np.stack([m[L:], m[L:]])
+    fast, slow, (has, j, _, tied) = _both_extractions(conf, np.float32(thr), v0, v1)
+    for field in fast._fields:
+        np.testing.assert_array_equal(np.asarray(getattr(fast, field)), np.asarray(getattr(slow, field)), field)
+    mask = np.stack([np.asarray(mutual_nearest(conf[k], thr, v0[k], v1[k])) for k in range(2)])
+    row_max = conf.max(-1)
+    expect_tied = bool((((conf == row_max[..., None]).sum(-1) > 1) & (row_max > np.float32(thr))).any())
+    assert bool(tied) == expect_tied
+    if not expect_tied:  # the vector path itself (not the fallback) gave the rows
+        np.testing.assert_array_equal(np.asarray(has), mask.any(-1))
+        np.testing.assert_array_equal(np.asarray(j)[mask.any(-1)], mask.argmax(-1)[mask.any(-1)])
+
+
+def test_mutual_matches_checks_its_inputs(unchecked):
+    with pytest.raises(ValueError, match="valid1 must have shape"):
+        mutual_matches(jnp.zeros((2, 4, 5)), 0.1, None, jnp.ones((2, 4), bool), 3)
+    with pytest.raises(ValueError, match="max_matches must be a positive int"):
+        mutual_matches(jnp.zeros((4, 5)), 0.1, None, None, 0)
