@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-from flax import nnx
 from onepose_jax.data.onepose import read_object
 from onepose_jax.data.views import RenderedViews
 from onepose_jax.nets.configs import LOFTR_SFM_TINY
@@ -12,13 +11,15 @@ from onepose_jax.sfm.features import average_features, backbone_maps
 from onepose_jax.sfm.gt_model import GroundTruthModelConfig, ground_truth_model
 from onepose_jax.sfm.object_model import ObjectModel
 
+from ..nets._load import numpy_init
+
 S = 64
 
 
 @pytest.fixture(scope="module")
 def model_and_views(cereal_capture):
     views = RenderedViews(read_object(cereal_capture).sequence_dirs)
-    loftr = LoFTR(LOFTR_SFM_TINY, rngs=nnx.Rngs(0))
+    loftr = numpy_init(LoFTR, LOFTR_SFM_TINY, 0)  # seeded numpy weights: no per-shape init programs to compile
     cfg = GroundTruthModelConfig(ref_every=4, size=S, grid_stride=8, max_points=200)
     return ground_truth_model(views, loftr, cfg, provenance={"weights": "random"}), views, loftr, cfg
 

@@ -132,7 +132,9 @@ TASK = MatcherTaskConfig(loftr="random", size=S, ref_every=2, grid_stride=8, max
 
 
 def test_samples_hold_a_padded_cloud_seen_by_the_query(capture):
-    loftr = LoFTR(LOFTR_SFM_TINY, rngs=nnx.Rngs(0))
+    from ..nets._load import numpy_init
+
+    loftr = numpy_init(LoFTR, LOFTR_SFM_TINY, 0)  # seeded numpy weights: no per-shape init programs to compile
     src = MatcherSamples([capture], loftr, TASK)
     assert len(src) == 16  # every frame of both sequences is a query
     b = src.load(np.array([0, 9]), np.zeros((2, 3), np.int64))
