@@ -150,15 +150,24 @@ def extract_matches(mask: Bool[ArrayLike, "L S"], conf: Float[ArrayLike, "L S"],
         raise ValueError(
             f"conf must have shape [L, S] = {list(mask.shape)} like mask, got {list(conf.shape)}"
         )
+    _check_max_matches(max_matches)
+    # each row's first True column
+    return _compact_rows(mask.any(axis=-1), jnp.argmax(mask, axis=-1).astype(jnp.int32), conf, max_matches)
+
+
+def _check_max_matches(max_matches) -> None:
     if not isinstance(max_matches, (int, np.integer)) or max_matches <= 0:
         raise ValueError(f"max_matches must be a positive int (a static size), got {max_matches!r}")
-    row_has = mask.any(axis=-1)  # [L]
-    j_all = jnp.argmax(mask, axis=-1).astype(jnp.int32)  # first True column per row
-    num = row_has.sum().astype(jnp.int32)
-    (i_ids,) = jnp.nonzero(row_has, size=max_matches, fill_value=0)
+
+
+def _compact_rows(has, j, conf, max_matches: int) -> Matches:
+    """`Matches` of one element from each row's match: has bool [L], its column j int32 [L], conf [L, S]; rows
+    in ascending order, the first `max_matches` kept."""
+    num = has.sum().astype(jnp.int32)
+    (i_ids,) = jnp.nonzero(has, size=max_matches, fill_value=0)
     i_ids = i_ids.astype(jnp.int32)
     valid = jnp.arange(max_matches) < num
-    j_ids = jnp.where(valid, j_all[i_ids], 0)
+    j_ids = jnp.where(valid, j[i_ids], 0)
     mconf = jnp.where(valid, conf[i_ids, j_ids], jnp.zeros((), conf.dtype))
     return Matches(i_ids=i_ids, j_ids=j_ids, mconf=mconf, valid=valid, num=num)
 
@@ -203,8 +212,7 @@ def mutual_matches(
     _check_matrix(conf, "conf")
     _check_side_mask(valid0, conf.shape[:-1], "valid0")
     _check_side_mask(valid1, conf.shape[:-2] + conf.shape[-1:], "valid1")
-    if not isinstance(max_matches, (int, np.integer)) or max_matches <= 0:
-        raise ValueError(f"max_matches must be a positive int (a static size), got {max_matches!r}")
+    _check_max_matches(max_matches)
     conf = jnp.asarray(conf)
     has, j, c, tied = _row_matches(conf, thr, valid0, valid1)
 
@@ -214,17 +222,7 @@ def mutual_matches(
 
     has, j = jax.lax.cond(tied, from_mask, lambda _: (has, j), None)
 
-    def compact(has, j, conf_row):
-        num = has.sum().astype(jnp.int32)
-        (i_ids,) = jnp.nonzero(has, size=max_matches, fill_value=0)
-        i_ids = i_ids.astype(jnp.int32)
-        valid = jnp.arange(max_matches) < num
-        j_ids = jnp.where(valid, j[i_ids], 0)
-        mconf = jnp.where(valid, conf_row[i_ids, j_ids], jnp.zeros((), conf_row.dtype))
-        return Matches(i_ids=i_ids, j_ids=j_ids, mconf=mconf, valid=valid, num=num)
-
-    batch = conf.shape[:-2]
-    flat = compact
-    for _ in batch:
-        flat = jax.vmap(flat)
-    return flat(has, j, conf)
+    compact = functools.partial(_compact_rows, max_matches=max_matches)
+    for _ in conf.shape[:-2]:
+        compact = jax.vmap(compact)
+    return compact(has, j, conf)
