@@ -295,10 +295,14 @@ def test_init_loads_every_parameter_of_a_saved_matcher_of_the_preset(tmp_path):
     from onepose_jax.nets.checkpoint import save_model
     from onepose_jax.nets.configs import MATCHER
 
-    saved = OnePosePlusMatcher(MATCHER_TINY, rngs=nnx.Rngs(5))
+    from ..nets._load import numpy_init
+
+    saved = numpy_init(OnePosePlusMatcher, MATCHER_TINY, seed=5)  # seeded numpy weights: no init programs
     save_model(tmp_path / "m", saved, MATCHER_TINY)
     init = _load_init(str(tmp_path / "m"), MATCHER_TINY, "matcher_tiny", "matcher")
-    fresh = OnePosePlusMatcher(MATCHER_TINY, rngs=nnx.Rngs(0))
+    fresh = numpy_init(OnePosePlusMatcher, MATCHER_TINY, seed=0)
+    assert not np.array_equal(np.asarray(fresh.backbone.conv1.kernel.get_value()),
+                              np.asarray(saved.backbone.conv1.kernel.get_value()))  # the update has work to do
     nnx.update(fresh, nnx.state(init, nnx.Any(nnx.Param, nnx.BatchStat)))
     for a, b in zip(jax_leaves(nnx.state(fresh, nnx.Param)), jax_leaves(nnx.state(saved, nnx.Param)), strict=True):
         np.testing.assert_array_equal(a, b)
