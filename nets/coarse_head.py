@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 from onepose_jax.nets.configs import CoarseMatchingConfig
-from onepose_jax.ops.matching import dual_softmax, mutual_matches, similarity
+from onepose_jax.ops.matching import dual_softmax, dual_softmax_matches, mutual_matches, similarity
 
 
 class MatchIds(NamedTuple):
@@ -42,6 +42,31 @@ def select_matches(
     thr = cfg.thr if thr is None else thr
     k = cfg.max_matches or min(conf.shape[-2], conf.shape[-1])
     m = mutual_matches(conf, thr, eligible0, eligible1, k)
+    return MatchIds(m.i_ids, m.j_ids, m.mconf, m.valid, m.num)
+
+
+#: From this many confidence entries per pair (L x S) on, `select_matches_from_features` computes the matches
+#: block by block instead of through the matrix. Measured on the SfM's pair program (shipped tiny LoFTR, batch 4,
+#: 2-core Zen 3): 256 px (1024 x 1024) 34.5 against 32.7 ms per pair, 384 px (2304^2) 112 against 133, 512 px
+#: (4096^2) 198 against 301 (docs/benchmarks.md, "SfM stages").
+BLOCKED_MIN_ENTRIES = 1 << 22
+
+
+def select_matches_from_features(
+    feat0, feat1, cfg: CoarseMatchingConfig, eligible0, eligible1, thr: float | Float[Array, ""] | None = None
+) -> MatchIds:
+    """The matches of `select_matches(confidence(feat0, feat1, cfg.temperature), cfg, eligible0, eligible1,
+    thr)`, for inference that needs only the matches: from `BLOCKED_MIN_ENTRIES` entries per pair on without
+    the confidence matrix (`ops.matching.dual_softmax_matches`, the same matches up to float32 rounding),
+    below it through the matrix (where that is faster).
+
+    Args: feat0 [B, L, C], feat1 [B, S, C] (the coarse transformer's outputs); the rest as `select_matches`.
+    """
+    if feat0.shape[-2] * feat1.shape[-2] < BLOCKED_MIN_ENTRIES:
+        return select_matches(confidence(feat0, feat1, cfg.temperature), cfg, eligible0, eligible1, thr)
+    thr = cfg.thr if thr is None else thr
+    k = cfg.max_matches or min(feat0.shape[-2], feat1.shape[-2])
+    m = dual_softmax_matches(feat0, feat1, cfg.temperature, thr, eligible0, eligible1, k)
     return MatchIds(m.i_ids, m.j_ids, m.mconf, m.valid, m.num)
 
 

@@ -16,7 +16,7 @@ from flax import nnx
 from jaxtyping import Array, Float
 from onepose_jax.nets.backbone import ResNetFPN
 from onepose_jax.nets.coarse_head import cell_corners as _cell_corners
-from onepose_jax.nets.coarse_head import check_scale, confidence, select_matches
+from onepose_jax.nets.coarse_head import check_scale, confidence, select_matches, select_matches_from_features
 from onepose_jax.nets.configs import LoFTRConfig
 from onepose_jax.nets.transformer import LocalFeatureTransformer
 from onepose_jax.ops.encoding import sine_position_encoding
@@ -46,7 +46,8 @@ class CoarseStage(NamedTuple):
 
 class CoarseMatches(NamedTuple):
     """Fixed-size coarse matches: ids int32 [B, K] (image0 / image1 cells), mconf, valid [B, K], num [B],
-    mkpts0_c / mkpts1_c [B, K, 2] (x, y) pixels (cell corners, no +0.5), conf_matrix [B, L0, L1]."""
+    mkpts0_c / mkpts1_c [B, K, 2] (x, y) pixels (cell corners, no +0.5), conf_matrix [B, L0, L1] (None from
+    `LoFTR.coarse_matches_from_tokens`, which does not build it)."""
 
     i_ids: jax.Array
     j_ids: jax.Array
@@ -55,7 +56,7 @@ class CoarseMatches(NamedTuple):
     num: jax.Array
     mkpts0_c: jax.Array
     mkpts1_c: jax.Array
-    conf_matrix: jax.Array
+    conf_matrix: jax.Array | None
 
 
 class FineStage(NamedTuple):
@@ -219,14 +220,39 @@ class LoFTR(nnx.Module):
 
         scale0_xy / scale1_xy [B, 2]: (x, y) factors from the network input to original pixels (default 1).
         """
+        elig0, elig1 = self._eligible(feats, scale0_xy, scale1_xy)
+        m = select_matches(conf_matrix, self.config.match_coarse, elig0, elig1, thr)
+        return self._coarse_matches(m, feats, scale0_xy, scale1_xy, conf_matrix)
+
+    def coarse_matches_from_tokens(
+        self, tokens0, tokens1, feats: BackboneFeatures, *, scale0_xy=None, scale1_xy=None,
+        thr: float | Float[Array, ""] | None = None,
+    ) -> CoarseMatches:
+        """`match_coarse(coarse_from_tokens(tokens0, tokens1).conf_matrix, feats, ...)` without the confidence
+        matrix (`nets.coarse_head.select_matches_from_features`; `conf_matrix` is None): the SfM's coarse stage.
+
+        The same matches up to float32 rounding: see `ops.matching.dual_softmax_matches`. feats: read for its
+        maps' shapes only (grid and image size).
+        """
+        feat0, feat1 = self.loftr_coarse(tokens0, tokens1, start=self.loftr_coarse.num_leading_self)
+        elig0, elig1 = self._eligible(feats, scale0_xy, scale1_xy)
+        m = select_matches_from_features(feat0, feat1, self.config.match_coarse, elig0, elig1, thr)
+        return self._coarse_matches(m, feats, scale0_xy, scale1_xy, None)
+
+    def _eligible(self, feats: BackboneFeatures, scale0_xy, scale1_xy):
+        """The cells that may match (border mask, all four sides) of both images, [B, L0] and [B, L1]."""
         cfg = self.config.match_coarse
         b, h0, w0, _ = feats.coarse0.shape
         _, h1, w1, _ = feats.coarse1.shape
         check_scale(scale0_xy, b, "scale0_xy")
         check_scale(scale1_xy, b, "scale1_xy")
-        elig0 = jnp.broadcast_to(border_mask(h0, w0, cfg.border_rm), (b, h0 * w0))
-        elig1 = jnp.broadcast_to(border_mask(h1, w1, cfg.border_rm), (b, h1 * w1))
-        m = select_matches(conf_matrix, cfg, elig0, elig1, thr)
+        return (jnp.broadcast_to(border_mask(h0, w0, cfg.border_rm), (b, h0 * w0)),
+                jnp.broadcast_to(border_mask(h1, w1, cfg.border_rm), (b, h1 * w1)))
+
+    def _coarse_matches(self, m, feats: BackboneFeatures, scale0_xy, scale1_xy, conf_matrix) -> CoarseMatches:
+        """`CoarseMatches` of selected cells: their corner pixels in each image."""
+        _, h0, w0, _ = feats.coarse0.shape
+        _, h1, w1, _ = feats.coarse1.shape
         img_h0 = feats.fine0.shape[1] * 2
         img_h1 = feats.fine1.shape[1] * 2
         k0 = _cell_corners(m.i_ids, w0, img_h0 / h0, scale0_xy)

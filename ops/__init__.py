@@ -21,7 +21,7 @@ __all__, __getattr__, __dir__ = lazy_exports(__name__, {
                  "grid_index", "sample_depth", "transform_points", "warp_with_depth", "axis_angle_to_matrix",
                  "matrix_to_axis_angle"),
     "attention": ("full_attention", "linear_attention"),
-    "matching": ("dual_softmax", "extract_matches", "mutual_matches", "mutual_nearest"),
+    "matching": ("dual_softmax", "dual_softmax_matches", "extract_matches", "mutual_matches", "mutual_nearest"),
     "fine": ("fine_expectation",),
     "sampling": ("sample_bilinear", "sample_nearest"),
 })

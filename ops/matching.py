@@ -152,7 +152,8 @@ def extract_matches(mask: Bool[ArrayLike, "L S"], conf: Float[ArrayLike, "L S"],
         )
     _check_max_matches(max_matches)
     # each row's first True column
-    return _compact_rows(mask.any(axis=-1), jnp.argmax(mask, axis=-1).astype(jnp.int32), conf, max_matches)
+    j = jnp.argmax(mask, axis=-1).astype(jnp.int32)
+    return _compact_rows(mask.any(axis=-1), j, _at(conf, j), max_matches)
 
 
 def _check_max_matches(max_matches) -> None:
@@ -160,16 +161,21 @@ def _check_max_matches(max_matches) -> None:
         raise ValueError(f"max_matches must be a positive int (a static size), got {max_matches!r}")
 
 
-def _compact_rows(has, j, conf, max_matches: int) -> Matches:
-    """`Matches` of one element from each row's match: has bool [L], its column j int32 [L], conf [L, S]; rows
-    in ascending order, the first `max_matches` kept."""
+def _compact_rows(has, j, c, max_matches: int) -> Matches:
+    """`Matches` of one element from each row's match: has bool [L], its column j int32 [L] and confidence
+    c [L]; rows in ascending order, the first `max_matches` kept."""
     num = has.sum().astype(jnp.int32)
     (i_ids,) = jnp.nonzero(has, size=max_matches, fill_value=0)
     i_ids = i_ids.astype(jnp.int32)
     valid = jnp.arange(max_matches) < num
     j_ids = jnp.where(valid, j[i_ids], 0)
-    mconf = jnp.where(valid, conf[i_ids, j_ids], jnp.zeros((), conf.dtype))
+    mconf = jnp.where(valid, c[i_ids], jnp.zeros((), c.dtype))
     return Matches(i_ids=i_ids, j_ids=j_ids, mconf=mconf, valid=valid, num=num)
+
+
+def _at(conf, j):
+    """conf [*B, L, S] at each row's column j [*B, L]."""
+    return jnp.take_along_axis(conf, j[..., None], axis=-1)[..., 0]
 
 
 def _row_matches(conf, thr, valid0, valid1):
@@ -178,7 +184,7 @@ def _row_matches(conf, thr, valid0, valid1):
     row_max = conf.max(axis=-1)
     col_max = conf.max(axis=-2)
     j = jnp.argmax(conf, axis=-1).astype(jnp.int32)
-    c = jnp.take_along_axis(conf, j[..., None], axis=-1)[..., 0]
+    c = _at(conf, j)
     has = (c > thr) & (c == jnp.take_along_axis(col_max, j, axis=-1))
     if valid0 is not None:
         has = has & valid0
@@ -221,8 +227,145 @@ def mutual_matches(
         return mask.any(axis=-1), jnp.argmax(mask, axis=-1).astype(jnp.int32)
 
     has, j = jax.lax.cond(tied, from_mask, lambda _: (has, j), None)
+    return _compact_batch(has, j, _at(conf, j), max_matches)
 
+
+def _compact_batch(has, j, c, max_matches: int) -> Matches:
+    """`_compact_rows` over the leading batch axes of has, j and c [*B, L]."""
     compact = functools.partial(_compact_rows, max_matches=max_matches)
-    for _ in conf.shape[:-2]:
+    for _ in has.shape[:-1]:
         compact = jax.vmap(compact)
-    return compact(has, j, conf)
+    return compact(has, j, c)
+
+
+def _finite_or_zero(x):
+    return jnp.where(jnp.isfinite(x), x, jnp.zeros_like(x))
+
+
+@functools.partial(jax.jit, inline=True, static_argnames=("temperature", "max_matches", "block"))
+def dual_softmax_matches(
+    feat0: Float[ArrayLike, "*B L C"],
+    feat1: Float[ArrayLike, "*B S C"],
+    temperature: float,
+    thr: float | Float[ArrayLike, ""],
+    valid0: Bool[ArrayLike, "*B L"] | None,
+    valid1: Bool[ArrayLike, "*B S"] | None,
+    max_matches: int,
+    mask0: Bool[ArrayLike, "*B L"] | None = None,
+    mask1: Bool[ArrayLike, "*B S"] | None = None,
+    block: int = 128,
+) -> Matches:
+    """The coarse matches of `mutual_matches(dual_softmax(similarity(feat0, feat1, temperature), mask0, mask1),
+    thr, valid0, valid1, max_matches)`, computed without the `[*B, L, S]` confidence matrix.
+
+    For inference that needs the matches but not the matrix (the SfM's coarse stage). At 512 x 512 images
+    (L = S = 4096) the matrix is 64 MB per pair, and writing such fresh arrays costs more than computing
+    them. Here the similarities are computed `block` rows at a time, twice:
+    1. each row's softmax statistics (maximum and sum of exponentials), and the columns' by an online
+       rescaled sum over the blocks;
+    2. each block's confidences from those statistics (`jax.nn.softmax`'s formula on both axes, masked as
+       `dual_softmax`), their row maxima and first maximising columns, and the running column maxima.
+
+    The confidences are those of the matrix path up to float32 rounding: the columns' sums of exponentials
+    are accumulated in another order (a few units in the last place, 2e-6 relative at most in the tests). So
+    the matches are the matrix path's, except that a match whose confidence ties with a rival (or with `thr`)
+    within that rounding may go either way. Where some row's maximum above `thr` is tied exactly, the batch
+    takes the matrix path instead (as `mutual_matches` does). mask0 / mask1: rows and columns that take part
+    in the softmaxes (padding); valid0 / valid1: rows and columns that may match (border, padding).
+    Returns `Matches` with a leading batch shape `*B`.
+    """
+    feat0, feat1 = jnp.asarray(feat0), jnp.asarray(feat1)
+    if feat0.ndim < 2 or feat1.ndim != feat0.ndim or feat1.shape[:-2] != feat0.shape[:-2] \
+            or feat1.shape[-1] != feat0.shape[-1]:
+        raise ValueError(f"feat0 [*B, L, C] and feat1 [*B, S, C] must agree in *B and C, got {list(feat0.shape)} "
+                         f"and {list(feat1.shape)}")
+    lead, (n0, c_dim), n1 = feat0.shape[:-2], feat0.shape[-2:], feat1.shape[-2]
+    for mask, name, n in ((valid0, "valid0", n0), (mask0, "mask0", n0), (valid1, "valid1", n1), (mask1, "mask1", n1)):
+        _check_side_mask(mask, lead + (n,), name)
+    _check_max_matches(max_matches)
+    if not isinstance(block, int) or block < 1:
+        raise ValueError(f"block must be a positive int, got {block!r}")
+
+    b = int(np.prod(lead))
+    dtype = jnp.result_type(feat0.dtype, feat1.dtype)
+    scale = jnp.sqrt(jnp.asarray(c_dim, dtype))
+    f0 = (feat0.astype(dtype) / scale).reshape(b, n0, c_dim)  # as `similarity`: each side over sqrt(C)
+    f1 = (feat1.astype(dtype) / scale).reshape(b, n1, c_dim)
+
+    def side(mask, n):
+        return jnp.ones((b, n), bool) if mask is None else jnp.asarray(mask).reshape(b, n)
+
+    m0, m1 = side(mask0, n0), side(mask1, n1)
+    # rows padded to whole blocks; the padding rows are masked out of both softmaxes
+    r = min(block, n0)
+    nb = -(-n0 // r)
+    pad = nb * r - n0
+    f0b = jnp.pad(f0, ((0, 0), (0, pad), (0, 0))).reshape(b, nb, r, c_dim).swapaxes(0, 1)
+    m0b = jnp.pad(m0, ((0, 0), (0, pad))).reshape(b, nb, r).swapaxes(0, 1)
+    neg = jnp.asarray(-jnp.inf, dtype)
+    zero = jnp.zeros((), dtype)
+
+    def logits(f_blk, m_blk):
+        s = jnp.einsum("brc,bsc->brs", f_blk, f1) / temperature
+        keep = m_blk[..., :, None] & m1[:, None, :]
+        return s, keep
+
+    def statistics(carry, xs):
+        col_max, col_sum = carry
+        s, keep = logits(*xs)
+        row_max = _finite_or_zero(jnp.max(jnp.where(keep, s, neg), axis=-1))
+        row_sum = jnp.sum(jnp.where(keep, jnp.exp(jnp.where(keep, s - row_max[..., None], zero)), zero), axis=-1)
+        new_max = jnp.maximum(col_max, jnp.max(jnp.where(keep, s, neg), axis=-2))
+        shift = _finite_or_zero(new_max)
+        e = jnp.where(keep, jnp.exp(jnp.where(keep, s - shift[:, None, :], zero)), zero)
+        col_sum = col_sum * jnp.where(jnp.isfinite(col_max), jnp.exp(col_max - shift), zero) + e.sum(axis=-2)
+        return (new_max, col_sum), (row_max, row_sum)
+
+    init = (jnp.full((b, n1), neg), jnp.zeros((b, n1), dtype))
+    (col_max, col_sum), (row_max, row_sum) = jax.lax.scan(statistics, init, (f0b, m0b))
+    col_max = _finite_or_zero(col_max)
+    col_den = jnp.where(col_sum > 0, col_sum, jnp.ones_like(col_sum))
+    row_den = jnp.where(row_sum > 0, row_sum, jnp.ones_like(row_sum))
+
+    def select(conf_col_max, xs):
+        f_blk, m_blk, rmax, rden = xs
+        s, keep = logits(f_blk, m_blk)
+        p_col = jnp.where(keep, jnp.exp(jnp.where(keep, s - col_max[:, None, :], zero)), zero) / col_den[:, None, :]
+        p_row = jnp.where(keep, jnp.exp(jnp.where(keep, s - rmax[..., None], zero)), zero) / rden[..., None]
+        conf = p_col * p_row
+        best = conf.max(axis=-1)
+        # the maximising column from the count of maxima and the sum of their columns: two plain reductions,
+        # which vectorise, where argmax is a (value, index) reduction that does not; several maxima: a tie
+        at_max = conf == best[..., None]
+        count = at_max.sum(axis=-1, dtype=jnp.int32)
+        j = jnp.where(at_max, jax.lax.broadcasted_iota(jnp.int32, conf.shape, 2), 0).sum(axis=-1)
+        j = jnp.where(count == 1, j, 0)  # (a tie: the batch is redone by the matrix path if it matters)
+        return jnp.maximum(conf_col_max, conf.max(axis=-2)), (best, j, count)
+
+    conf_col_max, (best, j, count) = jax.lax.scan(
+        select, jnp.zeros((b, n1), dtype), (f0b, m0b, row_max, row_den))
+
+    def rows(x):  # [nb, b, r] -> [b, n0]
+        return x.swapaxes(0, 1).reshape(b, nb * r)[:, :n0]
+
+    best, j, count = rows(best), rows(j), rows(count)
+    has = (best > thr) & (best == jnp.take_along_axis(conf_col_max, j, axis=-1))
+    if valid0 is not None:
+        has = has & jnp.asarray(valid0).reshape(b, n0)
+    if valid1 is not None:
+        has = has & jnp.take_along_axis(jnp.asarray(valid1).reshape(b, n1), j, axis=-1)
+    tied = ((count > 1) & (best > thr)).any()
+
+    def from_matrix(_):
+        conf = dual_softmax(jnp.einsum("blc,bsc->bls", f0, f1) / temperature,
+                            None if mask0 is None else m0, None if mask1 is None else m1)
+        v0 = None if valid0 is None else jnp.asarray(valid0).reshape(b, n0)
+        v1 = None if valid1 is None else jnp.asarray(valid1).reshape(b, n1)
+        m = mutual_matches(conf, thr, v0, v1, max_matches)
+        return m
+
+    def from_blocks(_):
+        return _compact_batch(has, j, best, max_matches)
+
+    m = jax.lax.cond(tied, from_matrix, from_blocks, None)
+    return Matches(*(x.reshape(lead + x.shape[1:]) for x in m))

@@ -203,8 +203,8 @@ def _jitted_coarse():
 
     @functools.partial(nnx.jit, static_argnames=("shapes",))
     def match(model, t0, t1, thr, shapes):
-        stage = model.coarse_from_tokens(t0, t1)
-        m = model.match_coarse(stage.conf_matrix, shapes, thr=thr)  # reads only the maps' shapes
+        # without the [B, L0, L1] confidence matrix (ops.matching.dual_softmax_matches); reads the maps' shapes
+        m = model.coarse_matches_from_tokens(t0, t1, shapes, thr=thr)
         return m.mkpts0_c, m.mkpts1_c, m.mconf, m.valid
 
     return tokens, match

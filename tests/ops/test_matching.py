@@ -12,6 +12,7 @@ from onepose_jax.ops.matching import (
     _row_matches,
     border_mask,
     dual_softmax,
+    dual_softmax_matches,
     extract_matches,
     mutual_matches,
     mutual_nearest,
@@ -279,3 +280,113 @@ def test_mutual_matches_checks_its_inputs(unchecked):
         mutual_matches(jnp.zeros((2, 4, 5)), 0.1, None, jnp.ones((2, 4), bool), 3)
     with pytest.raises(ValueError, match="max_matches must be a positive int"):
         mutual_matches(jnp.zeros((4, 5)), 0.1, None, None, 0)
+
+
+# ------------------------------------------------------------------ matches without the confidence matrix
+
+U32 = 2.0**-24  # float32 unit roundoff
+
+
+def _conf64(f0, f1, temperature, mask0, mask1):
+    """The dual-softmax confidence in float64 (numpy): the truth both float32 paths approximate."""
+    f0 = np.asarray(f0, np.float64) / np.sqrt(f0.shape[-1])
+    f1 = np.asarray(f1, np.float64) / np.sqrt(f1.shape[-1])
+    s = np.einsum("blc,bsc->bls", f0, f1) / temperature
+    keep = mask0[..., :, None] & mask1[..., None, :]
+    s = np.where(keep, s, -np.inf)
+
+    def softmax(axis):
+        m = np.max(s, axis=axis, keepdims=True)
+        e = np.where(keep, np.exp(s - np.where(np.isfinite(m), m, 0.0)), 0.0)
+        d = e.sum(axis=axis, keepdims=True)
+        return e / np.where(d > 0, d, 1.0)
+
+    return softmax(-2) * softmax(-1)
+
+
+def _conf_tol(f0, f1, temperature):
+    """First-order bound on the relative float32 error of a dual-softmax confidence, for either path: the
+    logits' dot products (C + 2 roundings of terms up to max sum|f0 f1| / (C T)) enter each of the two
+    exponentials twice (the entry and the maximum it is shifted by), each softmax sums L or S terms ((n - 1) u)
+    and rounds its exp and division, and the product rounds once: 8 ds + (L + S + 8) u."""
+    c = f0.shape[-1]
+    abs_dot = np.einsum("blc,bsc->bls", np.abs(f0).astype(np.float64), np.abs(f1).astype(np.float64)).max()
+    ds = (c + 2) * U32 * abs_dot / (c * temperature)
+    return 8 * ds + (f0.shape[-2] + f1.shape[-2] + 8) * U32
+
+
+def _near_tie(conf, i, j, thr, tol):
+    """Whether entry (i, j) of a float64 confidence matrix is within rounding of a rival: thr, another entry of
+    its row or another entry of its column (then float32 rounding may decide its match either way)."""
+    c = conf[i, j]
+    rivals = np.r_[thr, np.delete(conf[i], j), np.delete(conf[:, j], i)]
+    return bool(np.min(np.abs(rivals - c)) <= 2 * tol * c)
+
+
+_B2, _L2, _S2, _C2 = 2, 13, 11, 8
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), gain=st.floats(0.5, 3.0), thr=st.floats(0.0, 0.5), block=st.sampled_from([1, 4, 13, 64]))
+def test_dual_softmax_matches_equal_the_matrix_path(seed, gain, thr, block):
+    """The blocked path (no [L, S] matrix) against mutual_matches(dual_softmax(similarity(...))), with softmax
+    masks (padding), eligibility masks and rows that do not fill the last block: each path's confidences
+    within the float32 bound of the float64 truth, and the same matches except where the truth is a near tie.
+    Catches a wrong column normalisation (the online rescaled sums), a padding row leaking into a column's
+    softmax, a lost mask, a wrong row of a block, or a wrong maximising column."""
+    rng = np.random.default_rng(seed)
+    f0 = (gain * rng.standard_normal((_B2, _L2, _C2))).astype(np.float32)
+    f1 = (gain * rng.standard_normal((_B2, _S2, _C2))).astype(np.float32)
+    f1[:, :5] = f0[:, 2:7] + 0.3 * rng.standard_normal((_B2, 5, _C2)).astype(np.float32)  # some clear matches
+    m0, m1 = rng.random((_B2, _L2)) > 0.2, rng.random((_B2, _S2)) > 0.2
+    v0, v1 = m0 & (rng.random((_B2, _L2)) > 0.2), m1 & (rng.random((_B2, _S2)) > 0.2)
+    t = 0.1
+    lean = dual_softmax_matches(f0, f1, t, np.float32(thr), v0, v1, _L2, m0, m1, block=block)
+    exact = mutual_matches(dual_softmax(similarity(f0, f1, t), m0, m1), np.float32(thr), v0, v1, _L2)
+    truth = _conf64(f0, f1, t, m0, m1)
+    tol = _conf_tol(f0, f1, t)
+    for b in range(_B2):
+        pairs = {}
+        for name, m in (("lean", lean), ("exact", exact)):
+            n = int(m.num[b])
+            i, j, c = (np.asarray(x[b][:n]) for x in (m.i_ids, m.j_ids, m.mconf))
+            assert np.asarray(m.valid[b]).sum() == n and np.all(np.diff(i) > 0), name
+            assert np.all(v0[b][i]) and np.all(v1[b][j]) and np.all(c > np.float32(thr)), name
+            np.testing.assert_allclose(c, truth[b][i, j], rtol=tol, atol=0, err_msg=name)
+            pairs[name] = set(zip(i.tolist(), j.tolist(), strict=True))
+        for i, j in pairs["lean"] ^ pairs["exact"]:
+            assert _near_tie(truth[b], i, j, thr, tol), (b, i, j)
+
+
+def test_dual_softmax_matches_take_the_matrix_path_at_an_exact_tie():
+    """A row whose maximum is tied (two equal columns of feat1, clearly above thr): the blocked path cannot
+    tell which maximum the matrix path keeps, so it returns the matrix path's matches (row 4 keeps its first
+    maximum, column 3, which the blocked rows alone would drop). The confidences come from another compiled
+    program than the standalone matrix path's, so they agree to the float32 bound, not bit for bit."""
+    rng = np.random.default_rng(0)
+    f0 = (2 * rng.standard_normal((1, 10, 8))).astype(np.float32)
+    f1 = (2 * rng.standard_normal((1, 12, 8))).astype(np.float32)
+    f0[0, 4] *= 3  # the longest row: the maximum of the columns along it
+    f1[0, 7] = f1[0, 3] = f0[0, 4]  # row 4's maximum: columns 3 and 7, equal
+    lean = dual_softmax_matches(f0, f1, 0.1, 0.0, None, None, 10, block=4)
+    exact = mutual_matches(dual_softmax(similarity(f0, f1, 0.1)), 0.0, None, None, 10)
+    conf = np.asarray(dual_softmax(similarity(f0, f1, 0.1)))[0]
+    assert conf[4, 3] == conf[4, 7] == conf[4].max() > 0.0  # the tie is there
+    for field in ("i_ids", "j_ids", "valid", "num"):
+        np.testing.assert_array_equal(np.asarray(getattr(lean, field)), np.asarray(getattr(exact, field)), field)
+    assert (4, 3) in set(zip(np.asarray(lean.i_ids[0]).tolist(), np.asarray(lean.j_ids[0]).tolist(), strict=True))
+    np.testing.assert_allclose(np.asarray(lean.mconf), np.asarray(exact.mconf), rtol=_conf_tol(f0, f1, 0.1), atol=0)
+
+
+def test_dual_softmax_matches_check_their_inputs(unchecked):
+    f = jnp.zeros((2, 6, 4))
+    with pytest.raises(ValueError, match="must agree in"):
+        dual_softmax_matches(f, jnp.zeros((2, 5, 3)), 0.1, 0.2, None, None, 4)
+    with pytest.raises(ValueError, match="valid1 must have shape"):
+        dual_softmax_matches(f, f, 0.1, 0.2, None, jnp.ones((2, 5), bool), 4)
+    with pytest.raises(ValueError, match="mask0 must have shape"):
+        dual_softmax_matches(f, f, 0.1, 0.2, None, None, 4, mask0=jnp.ones((6,), bool))
+    with pytest.raises(ValueError, match="max_matches must be a positive int"):
+        dual_softmax_matches(f, f, 0.1, 0.2, None, None, 0)
+    with pytest.raises(ValueError, match="block must be a positive int"):
+        dual_softmax_matches(f, f, 0.1, 0.2, None, None, 4, block=0)

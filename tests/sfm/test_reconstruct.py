@@ -251,14 +251,22 @@ def test_evaluate_sfm_scores_ours_and_sift_against_the_mesh(small_capture, recon
     assert picture is not None and picture.shape[1] > 3 * picture.shape[0] // 2  # three panels side by side
 
 
-def test_cached_backbone_coarse_matching_equals_matching_pair_by_pair(small_capture):
+@pytest.mark.parametrize("blocked", [False, True])
+def test_cached_backbone_coarse_matching_equals_matching_pair_by_pair(small_capture, blocked, monkeypatch):
     """Each image's backbone and coarse tokens (PE, leading self layer) once, pairs batched: the same matches
-    as LoFTR's own coarse mode pair by pair."""
+    as LoFTR's own coarse mode pair by pair; `blocked`: with the matches computed without the confidence
+    matrix (`ops.matching.dual_softmax_matches`, which the SfM uses from 2^22 entries per pair on, 512 px)."""
     import jax.numpy as jnp
+    from onepose_jax.nets import coarse_head
     from onepose_jax.nets.pretrained import load_loftr
+    from onepose_jax.sfm import reconstruct
     from onepose_jax.sfm.features import backbone_maps
     from onepose_jax.sfm.reconstruct import ReconstructConfig, coarse_match_pairs, read_capture
 
+    if blocked:
+        monkeypatch.setattr(coarse_head, "BLOCKED_MIN_ENTRIES", 0)
+    # programs traced under this size rule, not the process-wide ones built under the default
+    monkeypatch.setattr(reconstruct, "_jitted_coarse", reconstruct._jitted_coarse.__wrapped__)
     cap = read_capture(small_capture, ReconstructConfig(down_ratio=1))
     loftr, _ = load_loftr()
     pairs = np.array([[0, 1], [1, 0], [2, 4], [5, 6], [7, 3]])
