@@ -102,7 +102,7 @@ def _matcher_forward():
     from flax import nnx
 
     def forward(m, image, kp, dc, df, valid, thr):
-        out = m(image, kp, dc, df, valid, thr=thr)
+        out = m(image, kp, dc, df, valid, thr=thr, conf_matrix=False)  # inference: no matrix out
         return out.mkpts_3d, out.mkpts_query_f, out.valid
 
     return nnx.jit(forward, static_argnames="thr")

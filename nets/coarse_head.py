@@ -53,20 +53,23 @@ BLOCKED_MIN_ENTRIES = 1 << 22
 
 
 def select_matches_from_features(
-    feat0, feat1, cfg: CoarseMatchingConfig, eligible0, eligible1, thr: float | Float[Array, ""] | None = None
+    feat0, feat1, cfg: CoarseMatchingConfig, eligible0, eligible1, thr: float | Float[Array, ""] | None = None,
+    mask0=None, mask1=None,
 ) -> MatchIds:
-    """The matches of `select_matches(confidence(feat0, feat1, cfg.temperature), cfg, eligible0, eligible1,
-    thr)`, for inference that needs only the matches: from `BLOCKED_MIN_ENTRIES` entries per pair on without
-    the confidence matrix (`ops.matching.dual_softmax_matches`, the same matches up to float32 rounding),
-    below it through the matrix (where that is faster).
+    """The matches of `select_matches(confidence(feat0, feat1, cfg.temperature, mask0, mask1), cfg, eligible0,
+    eligible1, thr)`, for inference that needs only the matches: from `BLOCKED_MIN_ENTRIES` entries per pair on
+    without the confidence matrix (`ops.matching.dual_softmax_matches`, the same matches up to float32
+    rounding), below it through the matrix (where that is faster).
 
-    Args: feat0 [B, L, C], feat1 [B, S, C] (the coarse transformer's outputs); the rest as `select_matches`.
+    Args: feat0 [B, L, C], feat1 [B, S, C] (the coarse transformer's outputs); mask0 / mask1 the rows and
+    columns that take part in the softmaxes (padding; None: all); the rest as `select_matches`.
     """
     if feat0.shape[-2] * feat1.shape[-2] < BLOCKED_MIN_ENTRIES:
-        return select_matches(confidence(feat0, feat1, cfg.temperature), cfg, eligible0, eligible1, thr)
+        conf = confidence(feat0, feat1, cfg.temperature, mask0, mask1)
+        return select_matches(conf, cfg, eligible0, eligible1, thr)
     thr = cfg.thr if thr is None else thr
     k = cfg.max_matches or min(feat0.shape[-2], feat1.shape[-2])
-    m = dual_softmax_matches(feat0, feat1, cfg.temperature, thr, eligible0, eligible1, k)
+    m = dual_softmax_matches(feat0, feat1, cfg.temperature, thr, eligible0, eligible1, k, mask0, mask1)
     return MatchIds(m.i_ids, m.j_ids, m.mconf, m.valid, m.num)
 
 

@@ -15,7 +15,13 @@ import jax.numpy as jnp
 from flax import nnx
 from jaxtyping import Array, Float
 from onepose_jax.nets.backbone import ResNetFPN
-from onepose_jax.nets.coarse_head import cell_corners, check_scale, confidence, select_matches
+from onepose_jax.nets.coarse_head import (
+    cell_corners,
+    check_scale,
+    confidence,
+    select_matches,
+    select_matches_from_features,
+)
 from onepose_jax.nets.configs import MatcherConfig
 from onepose_jax.nets.points import PaddedPoints, pad_points, point_bucket
 from onepose_jax.nets.transformer import LocalFeatureTransformer, ReLU
@@ -76,7 +82,7 @@ class MatcherCoarseStage(NamedTuple):
 class MatcherOutput(NamedTuple):
     """Fixed-size 2D-3D matches: i_ids (3D point) / j_ids (query cell) int32 [B, K], mconf, valid [B, K],
     num [B], mkpts_3d [B, K, 3], mkpts_query_c / mkpts_query_f [B, K, 2] (x, y) query pixels, expec_f
-    [B, K, 3], conf_matrix [B, N, L]. Invalid rows are zeros."""
+    [B, K, 3], conf_matrix [B, N, L] (None from a call with conf_matrix=False). Invalid rows are zeros."""
 
     i_ids: jax.Array
     j_ids: jax.Array
@@ -87,7 +93,7 @@ class MatcherOutput(NamedTuple):
     mkpts_query_c: jax.Array
     mkpts_query_f: jax.Array
     expec_f: jax.Array
-    conf_matrix: jax.Array
+    conf_matrix: jax.Array | None
 
 
 class OnePosePlusMatcher(nnx.Module):
@@ -136,22 +142,29 @@ class OnePosePlusMatcher(nnx.Module):
 
         coarse_map [B, Hc, Wc, Cc]; desc3d [B, N, Cc] (already xyz-encoded); valid3d [B, N] bool or None.
         """
+        desc2d, desc3d = self.coarse_features(coarse_map, desc3d, valid3d)
+        conf = confidence(desc3d, desc2d, self.config.match_coarse.temperature, valid3d, None)
+        return MatcherCoarseStage(desc3d, desc2d, conf)
+
+    def coarse_features(self, coarse_map, desc3d, valid3d=None):
+        """`coarse` without the confidence: the transformed (desc2d [B, L, Cc], desc3d [B, N, Cc])."""
         _, h, w, c = coarse_map.shape
         pe = sine_position_encoding(c, h, w, temp_bug_fix=self.config.temp_bug_fix).astype(coarse_map.dtype)
         desc2d = (coarse_map + pe[None]).reshape(coarse_map.shape[0], h * w, c)
-        desc2d, desc3d = self.loftr_coarse(desc2d, desc3d, None, valid3d)
-        conf = confidence(desc3d, desc2d, self.config.match_coarse.temperature, valid3d, None)
-        return MatcherCoarseStage(desc3d, desc2d, conf)
+        return self.loftr_coarse(desc2d, desc3d, None, valid3d)
 
     def match_coarse(
         self, conf_matrix, grid_hw: tuple[int, int], valid3d=None, thr: float | Float[Array, ""] | None = None
     ):
         """Threshold, top/left-only border mask on the query grid (SPEC 10.4), padding mask, mutual NN."""
+        return select_matches(conf_matrix, self.config.match_coarse, valid3d,
+                              self._eligible(conf_matrix.shape[0], grid_hw), thr)
+
+    def _eligible(self, b: int, grid_hw: tuple[int, int]):
+        """The query cells that may match [B, L]: the top/left-only border mask (SPEC 10.4)."""
         cfg = self.config.match_coarse
-        b = conf_matrix.shape[0]
         h, w = grid_hw
-        elig1 = jnp.broadcast_to(border_mask(h, w, cfg.border_rm, top_left_only=cfg.border_top_left_only), (b, h * w))
-        return select_matches(conf_matrix, cfg, valid3d, elig1, thr)
+        return jnp.broadcast_to(border_mask(h, w, cfg.border_rm, top_left_only=cfg.border_top_left_only), (b, h * w))
 
     def fine(self, fine_map, desc3d_fine, i_ids, j_ids, grid_w: int):
         """Fine stage at matches (i_ids 3D point, j_ids query cell; int [B, K]) -> expec_f [B, K, 3].
@@ -169,15 +182,27 @@ class OnePosePlusMatcher(nnx.Module):
 
     def __call__(
         self, query_image, keypoints3d, desc3d_coarse, desc3d_fine, valid3d=None, query_scale_xy=None,
-        *, thr: float | Float[Array, ""] | None = None,
+        *, thr: float | Float[Array, ""] | None = None, conf_matrix: bool = True,
     ) -> MatcherOutput:
         """Match query_image against a (padded) point cloud; query_scale_xy [B, 2] maps network-input pixels
-        to the original image as (x, y) factors (the reference's query_image_scale is (h, w): swap it)."""
+        to the original image as (x, y) factors (the reference's query_image_scale is (h, w): swap it).
+
+        conf_matrix=False: for inference, the output's conf_matrix is None and, from
+        `nets.coarse_head.BLOCKED_MIN_ENTRIES` entries on (large clouds, large queries), the matrix is not
+        built at all (`nets.coarse_head.select_matches_from_features`: the same matches up to float32 rounding).
+        """
         self.check_inputs(query_image, keypoints3d, desc3d_coarse, desc3d_fine, valid3d, query_scale_xy)
         coarse_map, fine_map = self.features(query_image)
-        stage = self.coarse(coarse_map, self.encode_points(keypoints3d, desc3d_coarse, valid3d), valid3d)
+        desc3d = self.encode_points(keypoints3d, desc3d_coarse, valid3d)
         _, hc, wc, _ = coarse_map.shape
-        m = self.match_coarse(stage.conf_matrix, (hc, wc), valid3d, thr)
+        if conf_matrix:
+            conf = self.coarse(coarse_map, desc3d, valid3d).conf_matrix
+            m = self.match_coarse(conf, (hc, wc), valid3d, thr)
+        else:
+            conf = None
+            desc2d, desc3d = self.coarse_features(coarse_map, desc3d, valid3d)
+            m = select_matches_from_features(desc3d, desc2d, self.config.match_coarse, valid3d,
+                                             self._eligible(desc2d.shape[0], (hc, wc)), thr, valid3d, None)
         img_h, hf = query_image.shape[1], fine_map.shape[1]
         v = m.valid[..., None]
         kq_c = cell_corners(m.j_ids, wc, img_h / hc, query_scale_xy) * v
@@ -186,4 +211,4 @@ class OnePosePlusMatcher(nnx.Module):
         if query_scale_xy is not None:
             off = off * query_scale_xy[:, None, :].astype(off.dtype)
         kpts3d = jax.vmap(lambda k, i: k[i])(keypoints3d, m.i_ids) * v
-        return MatcherOutput(m.i_ids, m.j_ids, m.mconf, m.valid, m.num, kpts3d, kq_c, kq_c + off, expec, stage.conf_matrix)
+        return MatcherOutput(m.i_ids, m.j_ids, m.mconf, m.valid, m.num, kpts3d, kq_c, kq_c + off, expec, conf)

@@ -142,6 +142,35 @@ def test_padding_does_not_change_results(onepose):
     assert not np.asarray(b.conf_matrix[0, n:]).any(), "padded rows must have zero confidence"
 
 
+@pytest.mark.parametrize("blocked", [False, True])
+def test_inference_without_the_conf_matrix_gives_the_same_matches(onepose, blocked, monkeypatch):
+    """`conf_matrix=False` (what pose estimation runs): the matches and fine keypoints of the full forward, on the
+    reference fixture's weights and inputs with padded points; `blocked`: the matches computed without the
+    matrix (`ops.matching.dual_softmax_matches`, which this forward uses from 2^22 entries on), so the padding
+    rows must stay out of the column softmax there too."""
+    from onepose_jax.nets import coarse_head
+
+    if blocked:
+        monkeypatch.setattr(coarse_head, "BLOCKED_MIN_ENTRIES", 0)
+    model, _, x = onepose
+    n = x["keypoints3d"].shape[1]
+    # padding rows that copy real points: were they to enter a column's softmax, they would halve its matches'
+    # confidences (pad_points' own filler has small similarities, so a leak could hide below the tolerance)
+    rows = np.r_[np.arange(n), np.arange(point_bucket(n + 1) - n) % n]
+    padded = dict(x, **{k: jnp.asarray(np.asarray(x[k])[:, rows]) for k in ("keypoints3d", "desc3d_coarse",
+                                                                          "desc3d_fine")},
+                  valid3d=jnp.asarray(np.arange(len(rows)) < n)[None])
+    full = forward(model, **padded, thr=jnp.float32(0))
+    lean = nnx.jit(lambda m, **kw: m(**kw, conf_matrix=False))(model, **padded, thr=jnp.float32(0))
+    assert lean.conf_matrix is None
+    k = int(full.num[0])
+    assert k > 0 and int(lean.num[0]) == k
+    for field in ("i_ids", "j_ids", "valid"):
+        np.testing.assert_array_equal(np.asarray(getattr(lean, field)), np.asarray(getattr(full, field)), field)
+    np.testing.assert_allclose(np.asarray(lean.mconf), np.asarray(full.mconf), rtol=1e-5, atol=0)
+    assert np.abs(np.asarray(lean.mkpts_query_f) - np.asarray(full.mkpts_query_f)).max() <= KPT_TOL_PX
+
+
 def test_point_buckets():
     assert [point_bucket(n) for n in (0, 1, 64, 65, 96, 97, 129, 300, 5000)] == [64, 64, 64, 96, 96, 128, 192, 384, 6144]
     with pytest.raises(ValueError, match="smaller"):
