@@ -338,7 +338,7 @@ def dual_softmax_matches(
         # which vectorise, where argmax is a (value, index) reduction that does not; several maxima: a tie
         at_max = conf == best[..., None]
         count = at_max.sum(axis=-1, dtype=jnp.int32)
-        j = jnp.where(at_max, jax.lax.broadcasted_iota(jnp.int32, conf.shape, 2), 0).sum(axis=-1)
+        j = jnp.where(at_max, jax.lax.broadcasted_iota(jnp.int32, conf.shape, 2), 0).sum(axis=-1, dtype=jnp.int32)
         j = jnp.where(count == 1, j, 0)  # (a tie: the batch is redone by the matrix path if it matters)
         return jnp.maximum(conf_col_max, conf.max(axis=-2)), (best, j, count)
 

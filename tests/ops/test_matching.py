@@ -378,6 +378,24 @@ def test_dual_softmax_matches_take_the_matrix_path_at_an_exact_tie():
     np.testing.assert_allclose(np.asarray(lean.mconf), np.asarray(exact.mconf), rtol=_conf_tol(f0, f1, 0.1), atol=0)
 
 
+def test_dual_softmax_matches_run_in_float64():
+    """A float64 run (jax x64, as the float64 parity runs use) computes in float64, keeps int32 indices on both
+    branches of the tie fallback, and gives the float64 matrix path's matches and confidences to float64
+    round-off."""
+    rng = np.random.default_rng(1)
+    f0 = 2 * rng.standard_normal((2, 20, 8))
+    f1 = np.concatenate([f0[:, :10] + 0.1 * rng.standard_normal((2, 10, 8)), rng.standard_normal((2, 7, 8))], 1)
+    with jax.enable_x64(True):
+        a, b = jnp.asarray(f0, jnp.float64), jnp.asarray(f1, jnp.float64)
+        lean = dual_softmax_matches(a, b, 0.1, 0.2, None, None, 17, block=6)
+        exact = mutual_matches(dual_softmax(similarity(a, b, 0.1)), 0.2, None, None, 17)
+    assert lean.mconf.dtype == jnp.float64 and lean.i_ids.dtype == lean.j_ids.dtype == jnp.int32
+    assert int(lean.num.min()) > 0
+    for field in ("i_ids", "j_ids", "valid", "num"):
+        np.testing.assert_array_equal(np.asarray(getattr(lean, field)), np.asarray(getattr(exact, field)), field)
+    np.testing.assert_allclose(np.asarray(lean.mconf), np.asarray(exact.mconf), rtol=1e-12, atol=0)
+
+
 def test_dual_softmax_matches_check_their_inputs(unchecked):
     f = jnp.zeros((2, 6, 4))
     with pytest.raises(ValueError, match="must agree in"):
