@@ -280,6 +280,8 @@ def dual_softmax_matches(
         raise ValueError(f"feat0 [*B, L, C] and feat1 [*B, S, C] must agree in *B and C, got {list(feat0.shape)} "
                          f"and {list(feat1.shape)}")
     lead, (n0, c_dim), n1 = feat0.shape[:-2], feat0.shape[-2:], feat1.shape[-2]
+    if n0 < 1 or n1 < 1:
+        raise ValueError(f"feat0 and feat1 need at least one row each, got {list(feat0.shape)} and {list(feat1.shape)}")
     for mask, name, n in ((valid0, "valid0", n0), (mask0, "mask0", n0), (valid1, "valid1", n1), (mask1, "mask1", n1)):
         _check_side_mask(mask, lead + (n,), name)
     _check_max_matches(max_matches)

@@ -406,5 +406,7 @@ def test_dual_softmax_matches_check_their_inputs(unchecked):
         dual_softmax_matches(f, f, 0.1, 0.2, None, None, 4, mask0=jnp.ones((6,), bool))
     with pytest.raises(ValueError, match="max_matches must be a positive int"):
         dual_softmax_matches(f, f, 0.1, 0.2, None, None, 0)
+    with pytest.raises(ValueError, match="at least one row each"):
+        dual_softmax_matches(f, jnp.zeros((2, 0, 4)), 0.1, 0.2, None, None, 4)
     with pytest.raises(ValueError, match="block must be a positive int"):
         dual_softmax_matches(f, f, 0.1, 0.2, None, None, 4, block=0)
