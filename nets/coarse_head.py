@@ -39,10 +39,15 @@ def select_matches(
     match: border mask and padding); thr overrides cfg.thr (a Python float, or a scalar array so that one
     compiled forward serves every threshold).
     """
-    thr = cfg.thr if thr is None else thr
-    k = cfg.max_matches or min(conf.shape[-2], conf.shape[-1])
+    thr, k = _threshold_and_slots(cfg, thr, conf.shape[-2], conf.shape[-1])
     m = mutual_matches(conf, thr, eligible0, eligible1, k)
     return MatchIds(m.i_ids, m.j_ids, m.mconf, m.valid, m.num)
+
+
+def _threshold_and_slots(cfg: CoarseMatchingConfig, thr, rows: int, cols: int):
+    """The threshold (thr, or the config's) and the static number of match slots K (the config's, or min(L, S),
+    which mutual nearest neighbours never exceed)."""
+    return (cfg.thr if thr is None else thr), (cfg.max_matches or min(rows, cols))
 
 
 #: From this many confidence entries per pair (L x S) on, `select_matches_from_features` computes the matches
@@ -67,8 +72,7 @@ def select_matches_from_features(
     if feat0.shape[-2] * feat1.shape[-2] < BLOCKED_MIN_ENTRIES:
         conf = confidence(feat0, feat1, cfg.temperature, mask0, mask1)
         return select_matches(conf, cfg, eligible0, eligible1, thr)
-    thr = cfg.thr if thr is None else thr
-    k = cfg.max_matches or min(feat0.shape[-2], feat1.shape[-2])
+    thr, k = _threshold_and_slots(cfg, thr, feat0.shape[-2], feat1.shape[-2])
     m = dual_softmax_matches(feat0, feat1, cfg.temperature, thr, eligible0, eligible1, k, mask0, mask1)
     return MatchIds(m.i_ids, m.j_ids, m.mconf, m.valid, m.num)
 

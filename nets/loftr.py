@@ -220,7 +220,7 @@ class LoFTR(nnx.Module):
 
         scale0_xy / scale1_xy [B, 2]: (x, y) factors from the network input to original pixels (default 1).
         """
-        elig0, elig1 = self._eligible(feats, scale0_xy, scale1_xy)
+        elig0, elig1 = self._eligible(feats)
         m = select_matches(conf_matrix, self.config.match_coarse, elig0, elig1, thr)
         return self._coarse_matches(m, feats, scale0_xy, scale1_xy, conf_matrix)
 
@@ -235,24 +235,24 @@ class LoFTR(nnx.Module):
         maps' shapes only (grid and image size).
         """
         feat0, feat1 = self.loftr_coarse(tokens0, tokens1, start=self.loftr_coarse.num_leading_self)
-        elig0, elig1 = self._eligible(feats, scale0_xy, scale1_xy)
+        elig0, elig1 = self._eligible(feats)
         m = select_matches_from_features(feat0, feat1, self.config.match_coarse, elig0, elig1, thr)
         return self._coarse_matches(m, feats, scale0_xy, scale1_xy, None)
 
-    def _eligible(self, feats: BackboneFeatures, scale0_xy, scale1_xy):
+    def _eligible(self, feats: BackboneFeatures):
         """The cells that may match (border mask, all four sides) of both images, [B, L0] and [B, L1]."""
         cfg = self.config.match_coarse
         b, h0, w0, _ = feats.coarse0.shape
         _, h1, w1, _ = feats.coarse1.shape
-        check_scale(scale0_xy, b, "scale0_xy")
-        check_scale(scale1_xy, b, "scale1_xy")
         return (jnp.broadcast_to(border_mask(h0, w0, cfg.border_rm), (b, h0 * w0)),
                 jnp.broadcast_to(border_mask(h1, w1, cfg.border_rm), (b, h1 * w1)))
 
     def _coarse_matches(self, m, feats: BackboneFeatures, scale0_xy, scale1_xy, conf_matrix) -> CoarseMatches:
-        """`CoarseMatches` of selected cells: their corner pixels in each image."""
-        _, h0, w0, _ = feats.coarse0.shape
+        """`CoarseMatches` of selected cells: their corner pixels in each image (scaled by scale*_xy [B, 2])."""
+        b, h0, w0, _ = feats.coarse0.shape
         _, h1, w1, _ = feats.coarse1.shape
+        check_scale(scale0_xy, b, "scale0_xy")
+        check_scale(scale1_xy, b, "scale1_xy")
         img_h0 = feats.fine0.shape[1] * 2
         img_h1 = feats.fine1.shape[1] * 2
         k0 = _cell_corners(m.i_ids, w0, img_h0 / h0, scale0_xy)

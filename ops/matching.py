@@ -289,15 +289,18 @@ def dual_softmax_matches(
         raise ValueError(f"block must be a positive int, got {block!r}")
 
     b = int(np.prod(lead))
+    feat0, feat1 = feat0.reshape(b, n0, c_dim), feat1.reshape(b, n1, c_dim)
     dtype = jnp.result_type(feat0.dtype, feat1.dtype)
     scale = jnp.sqrt(jnp.asarray(c_dim, dtype))
-    f0 = (feat0.astype(dtype) / scale).reshape(b, n0, c_dim)  # as `similarity`: each side over sqrt(C)
-    f1 = (feat1.astype(dtype) / scale).reshape(b, n1, c_dim)
+    f0 = feat0.astype(dtype) / scale  # as `similarity`: each side over sqrt(C)
+    f1 = feat1.astype(dtype) / scale
 
-    def side(mask, n):
-        return jnp.ones((b, n), bool) if mask is None else jnp.asarray(mask).reshape(b, n)
+    def flat(mask, n):
+        return None if mask is None else jnp.asarray(mask).reshape(b, n)
 
-    m0, m1 = side(mask0, n0), side(mask1, n1)
+    v0, v1, mask0, mask1 = flat(valid0, n0), flat(valid1, n1), flat(mask0, n0), flat(mask1, n1)
+    m0 = jnp.ones((b, n0), bool) if mask0 is None else mask0
+    m1 = jnp.ones((b, n1), bool) if mask1 is None else mask1
     # rows padded to whole blocks; the padding rows are masked out of both softmaxes
     r = min(block, n0)
     nb = -(-n0 // r)
@@ -308,19 +311,24 @@ def dual_softmax_matches(
     zero = jnp.zeros((), dtype)
 
     def logits(f_blk, m_blk):
+        """A block's similarities [b, r, S] and which of them take part in the softmaxes."""
         s = jnp.einsum("brc,bsc->brs", f_blk, f1) / temperature
-        keep = m_blk[..., :, None] & m1[:, None, :]
-        return s, keep
+        return s, m_blk[..., :, None] & m1[:, None, :]
+
+    def exp_shifted(s, shift, keep):
+        """exp(s - shift) where kept, 0 elsewhere (as `ops.attention.masked_softmax`: no inf - inf)."""
+        return jnp.where(keep, jnp.exp(jnp.where(keep, s - shift, zero)), zero)
 
     def statistics(carry, xs):
         col_max, col_sum = carry
         s, keep = logits(*xs)
-        row_max = _finite_or_zero(jnp.max(jnp.where(keep, s, neg), axis=-1))
-        row_sum = jnp.sum(jnp.where(keep, jnp.exp(jnp.where(keep, s - row_max[..., None], zero)), zero), axis=-1)
-        new_max = jnp.maximum(col_max, jnp.max(jnp.where(keep, s, neg), axis=-2))
+        kept = jnp.where(keep, s, neg)
+        row_max = _finite_or_zero(kept.max(axis=-1))
+        row_sum = exp_shifted(s, row_max[..., None], keep).sum(axis=-1)
+        new_max = jnp.maximum(col_max, kept.max(axis=-2))
         shift = _finite_or_zero(new_max)
-        e = jnp.where(keep, jnp.exp(jnp.where(keep, s - shift[:, None, :], zero)), zero)
-        col_sum = col_sum * jnp.where(jnp.isfinite(col_max), jnp.exp(col_max - shift), zero) + e.sum(axis=-2)
+        rescale = jnp.where(jnp.isfinite(col_max), jnp.exp(col_max - shift), zero)
+        col_sum = col_sum * rescale + exp_shifted(s, shift[:, None, :], keep).sum(axis=-2)
         return (new_max, col_sum), (row_max, row_sum)
 
     init = (jnp.full((b, n1), neg), jnp.zeros((b, n1), dtype))
@@ -332,9 +340,8 @@ def dual_softmax_matches(
     def select(conf_col_max, xs):
         f_blk, m_blk, rmax, rden = xs
         s, keep = logits(f_blk, m_blk)
-        p_col = jnp.where(keep, jnp.exp(jnp.where(keep, s - col_max[:, None, :], zero)), zero) / col_den[:, None, :]
-        p_row = jnp.where(keep, jnp.exp(jnp.where(keep, s - rmax[..., None], zero)), zero) / rden[..., None]
-        conf = p_col * p_row
+        conf = (exp_shifted(s, col_max[:, None, :], keep) / col_den[:, None, :]) * \
+            (exp_shifted(s, rmax[..., None], keep) / rden[..., None])
         best = conf.max(axis=-1)
         # the maximising column from the count of maxima and the sum of their columns: two plain reductions,
         # which vectorise, where argmax is a (value, index) reduction that does not; several maxima: a tie
@@ -352,19 +359,15 @@ def dual_softmax_matches(
 
     best, j, count = rows(best), rows(j), rows(count)
     has = (best > thr) & (best == jnp.take_along_axis(conf_col_max, j, axis=-1))
-    if valid0 is not None:
-        has = has & jnp.asarray(valid0).reshape(b, n0)
-    if valid1 is not None:
-        has = has & jnp.take_along_axis(jnp.asarray(valid1).reshape(b, n1), j, axis=-1)
+    if v0 is not None:
+        has = has & v0
+    if v1 is not None:
+        has = has & jnp.take_along_axis(v1, j, axis=-1)
     tied = ((count > 1) & (best > thr)).any()
 
     def from_matrix(_):
-        conf = dual_softmax(jnp.einsum("blc,bsc->bls", f0, f1) / temperature,
-                            None if mask0 is None else m0, None if mask1 is None else m1)
-        v0 = None if valid0 is None else jnp.asarray(valid0).reshape(b, n0)
-        v1 = None if valid1 is None else jnp.asarray(valid1).reshape(b, n1)
-        m = mutual_matches(conf, thr, v0, v1, max_matches)
-        return m
+        conf = dual_softmax(similarity(feat0, feat1, temperature), mask0, mask1)
+        return mutual_matches(conf, thr, v0, v1, max_matches)
 
     def from_blocks(_):
         return _compact_batch(has, j, best, max_matches)
