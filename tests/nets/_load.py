@@ -149,6 +149,23 @@ def numpy_init(cls, config, seed: int = 0) -> nnx.Module:
     return model
 
 
+# float32 unit roundoff
+U32 = 2.0**-24
+
+
+def dual_softmax_rel_tol(f0, f1, temperature: float) -> float:
+    """First-order bound on the relative float32 error of a dual-softmax confidence of features f0 [*B, L, C] and
+    f1 [*B, S, C], for any summation order: the logits' dot products (C + 2 roundings of terms up to
+    max sum|f0 f1| / (C T)) enter each of the two exponentials twice (the entry and the maximum it is shifted by),
+    each softmax sums L or S terms ((n - 1) u) and rounds its exp and division, and the product rounds once:
+    8 ds + (L + S + 8) u. Two float32 computations of one confidence differ by at most twice this."""
+    f0, f1 = np.asarray(f0, np.float64), np.asarray(f1, np.float64)
+    c = f0.shape[-1]
+    abs_dot = np.einsum("...lc,...sc->...ls", np.abs(f0), np.abs(f1)).max()
+    ds = (c + 2) * U32 * abs_dot / (c * temperature)
+    return float(8 * ds + (f0.shape[-2] + f1.shape[-2] + 8) * U32)
+
+
 # Keypoint tolerance of the parity tests (brief / parity README: fine keypoints to 1e-3 px).
 KPT_TOL_PX = 1e-3
 

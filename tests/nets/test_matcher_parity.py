@@ -15,6 +15,7 @@ from ._load import (
     build_loaded,
     check_conf,
     check_match_set,
+    dual_softmax_rel_tol,
     fixture_config,
     fixture_state_dict,
     nchw_to_nhwc,
@@ -167,7 +168,14 @@ def test_inference_without_the_conf_matrix_gives_the_same_matches(onepose, block
     assert k > 0 and int(lean.num[0]) == k
     for field in ("i_ids", "j_ids", "valid"):
         np.testing.assert_array_equal(np.asarray(getattr(lean, field)), np.asarray(getattr(full, field)), field)
-    np.testing.assert_allclose(np.asarray(lean.mconf), np.asarray(full.mconf), rtol=1e-5, atol=0)
+    # two float32 computations of one confidence (different summation orders, possibly other matmul blocking on
+    # another instruction set): twice the derived worst-case bound, about 1 % here (large logits, T = 0.08). A
+    # padding row leaking into a column's softmax halves a confidence, a wrong normalisation is off by O(1)
+    desc2d, desc3d = nnx.jit(lambda m, img, kp, dc, v: m.coarse_features(m.features(img)[0], m.encode_points(kp, dc, v),
+                                                                        v))(
+        model, padded["query_image"], padded["keypoints3d"], padded["desc3d_coarse"], padded["valid3d"])
+    tol = 2 * dual_softmax_rel_tol(np.asarray(desc3d)[:, :n], desc2d, model.config.match_coarse.temperature)
+    np.testing.assert_allclose(np.asarray(lean.mconf), np.asarray(full.mconf), rtol=tol, atol=0)
     assert np.abs(np.asarray(lean.mkpts_query_f) - np.asarray(full.mkpts_query_f)).max() <= KPT_TOL_PX
 
 

@@ -19,6 +19,8 @@ from onepose_jax.ops.matching import (
     similarity,
 )
 
+from ..nets._load import dual_softmax_rel_tol
+
 # name -> (coarse grid (h, w), temperature, run thresholds, border on rows side, top_left_only)
 FIXTURES = {
     "loftr_small": ((30, 40), 0.1, {"thr0.2": 0.2, "thr0": 0.0}, True, False),
@@ -284,9 +286,6 @@ def test_mutual_matches_checks_its_inputs(unchecked):
 
 # ------------------------------------------------------------------ matches without the confidence matrix
 
-U32 = 2.0**-24  # float32 unit roundoff
-
-
 def _conf64(f0, f1, temperature, mask0, mask1):
     """The dual-softmax confidence in float64 (numpy): the truth both float32 paths approximate."""
     f0 = np.asarray(f0, np.float64) / np.sqrt(f0.shape[-1])
@@ -302,17 +301,6 @@ def _conf64(f0, f1, temperature, mask0, mask1):
         return e / np.where(d > 0, d, 1.0)
 
     return softmax(-2) * softmax(-1)
-
-
-def _conf_tol(f0, f1, temperature):
-    """First-order bound on the relative float32 error of a dual-softmax confidence, for either path: the
-    logits' dot products (C + 2 roundings of terms up to max sum|f0 f1| / (C T)) enter each of the two
-    exponentials twice (the entry and the maximum it is shifted by), each softmax sums L or S terms ((n - 1) u)
-    and rounds its exp and division, and the product rounds once: 8 ds + (L + S + 8) u."""
-    c = f0.shape[-1]
-    abs_dot = np.einsum("blc,bsc->bls", np.abs(f0).astype(np.float64), np.abs(f1).astype(np.float64)).max()
-    ds = (c + 2) * U32 * abs_dot / (c * temperature)
-    return 8 * ds + (f0.shape[-2] + f1.shape[-2] + 8) * U32
 
 
 def _near_tie(conf, i, j, thr, tol):
@@ -344,7 +332,7 @@ def test_dual_softmax_matches_equal_the_matrix_path(seed, gain, thr, block):
     lean = dual_softmax_matches(f0, f1, t, np.float32(thr), v0, v1, _L2, m0, m1, block=block)
     exact = mutual_matches(dual_softmax(similarity(f0, f1, t), m0, m1), np.float32(thr), v0, v1, _L2)
     truth = _conf64(f0, f1, t, m0, m1)
-    tol = _conf_tol(f0, f1, t)
+    tol = dual_softmax_rel_tol(f0, f1, t)
     for b in range(_B2):
         pairs = {}
         for name, m in (("lean", lean), ("exact", exact)):
@@ -375,7 +363,7 @@ def test_dual_softmax_matches_take_the_matrix_path_at_an_exact_tie():
     for field in ("i_ids", "j_ids", "valid", "num"):
         np.testing.assert_array_equal(np.asarray(getattr(lean, field)), np.asarray(getattr(exact, field)), field)
     assert (4, 3) in set(zip(np.asarray(lean.i_ids[0]).tolist(), np.asarray(lean.j_ids[0]).tolist(), strict=True))
-    np.testing.assert_allclose(np.asarray(lean.mconf), np.asarray(exact.mconf), rtol=_conf_tol(f0, f1, 0.1), atol=0)
+    np.testing.assert_allclose(np.asarray(lean.mconf), np.asarray(exact.mconf), rtol=2 * dual_softmax_rel_tol(f0, f1, 0.1), atol=0)
 
 
 def test_dual_softmax_matches_run_in_float64():
