@@ -197,6 +197,30 @@ def test_sfm_mode_queries_the_model_images_with_their_tracks(capture, saved_mode
     np.testing.assert_array_equal(again["keypoints3d"], b["keypoints3d"])  # seeded subsets
 
 
+def test_depth_mode_queries_every_frame_against_a_saved_model(capture, saved_model):
+    """A saved model with --task.observed depth (the recipe of the shipped matcher: models of the reference
+    sequence, queries from both): every frame of every sequence is a query, and a point is observed exactly
+    when the depth test of its view keeps it (catches tracks leaking in, or the wrong frame's depth)."""
+    from onepose_jax.data.onepose import read_object
+    from onepose_jax.data.views import RenderedViews
+    from onepose_jax.ops.geometry import points_visible
+    from onepose_jax.sfm.object_model import ObjectModel
+
+    model = ObjectModel.load(saved_model)
+    cfg = dataclasses.replace(TASK, models=(str(saved_model),), observed="depth", max_points=model.num_points)
+    src = MatcherSamples([capture], None, cfg)
+    assert len(src) == 16 > len(model.frames)  # both sequences' frames, not only the reference images
+    views = RenderedViews(read_object(capture).sequence_dirs)
+    b = src.load(np.array([3, 12]), np.zeros((2, 3), np.int64))
+    for k, (s, i) in enumerate([(0, 3), (1, 4)]):
+        q = views.view(s, i, S)
+        np.testing.assert_array_equal(b["T_cam_obj"][k], q["T_cam_obj"].astype(np.float32))
+        rows = [int(np.flatnonzero((model.points == x).all(1))[0]) for x in b["keypoints3d"][k]]
+        seen = points_visible(model.points, q["T_cam_obj"], q["K"], q["depth"], rel_thr=cfg.visibility_rel)[1]
+        np.testing.assert_array_equal(b["observed"][k], seen[rows])
+        assert 0 < b["observed"][k].sum() < model.num_points
+
+
 def test_warped_samples_and_random_padding(capture, saved_model):
     cfg = dataclasses.replace(TASK, models=(str(saved_model),), max_points=512, pad="random", warp=True)
     src = MatcherSamples([capture], None, cfg)
