@@ -187,9 +187,10 @@ def test_evaluation_photos_are_held_out_from_every_training_input():
     from onepose_jax.data.synth import PRESETS, for_split, load_bundled
 
     bundled = load_bundled("default")
+    sets = (bundled, load_bundled("procedural"))  # the matcher's extra training objects too
 
     def textures(split):
-        return {o.spec.texture.split(":", 1)[1] for o in bundled.split(split) if ":" in o.spec.texture}
+        return {o.spec.texture.split(":", 1)[1] for b in sets for o in b.split(split) if ":" in o.spec.texture}
 
     config = PRESETS[bundled.preset]
     training = set(TRAIN_PHOTOS) | textures("train") | set(for_split(config, "train").backdrops)
