@@ -1,9 +1,11 @@
-"""`onepose train loftr|matcher|export`: train our networks with the one trainer; export a run's checkpoint.
+"""`onepose train loftr|matcher|export|curve`: train our networks with the one trainer; export a run's
+checkpoint; plot a run's curves.
 
     onepose train loftr   [--workdir DIR] [--task.captures DIR ...] [--task.val-captures DIR ...] [--batch-size N]
                           [--max-steps N] [--lr LR] [...]
     onepose train matcher [--workdir DIR] [--task.captures DIR ...] [...]
     onepose train export  --workdir DIR --out DIR [--step best|last|N]
+    onepose train curve   --workdir DIR --out PNG [--window 50]
 
 Options come from the config dataclasses (`train.loftr_task.LoftrTaskConfig`, `train.matcher_task.
 MatcherTaskConfig`, `train.config.TrainConfig`) through tyro. Running the same command again resumes from the
@@ -25,11 +27,11 @@ from onepose_jax.train.config import LOFTR_TINY_TRAIN, MATCHER_TINY_TRAIN, Train
 
 COMMAND = "train"
 HELP = "train the LoFTR (2D-2D) or the OnePose++ (2D-3D) matcher with the one trainer; export a checkpoint"
-NETWORKS = ("loftr", "matcher", "export")
+NETWORKS = ("loftr", "matcher", "export", "curve")
 
 
 def arg_classes():
-    """The tyro argument dataclasses (LoftrArgs, MatcherArgs, ExportArgs), built on first use so that
+    """The tyro argument dataclasses (LoftrArgs, MatcherArgs, ExportArgs, CurveArgs), built on first use so that
     `onepose --help` does not import JAX."""
     import tyro
     from onepose_jax.train.loftr_task import LoftrTaskConfig
@@ -72,7 +74,18 @@ def arg_classes():
         overwrite: bool = False
         """replace --out if it exists"""
 
-    return LoftrArgs, MatcherArgs, ExportArgs
+    @dataclass(frozen=True)
+    class CurveArgs:
+        """Plot a training run's loss and validation metrics (`metrics.jsonl`) as a PNG; reads only."""
+
+        workdir: str
+        """the run folder (--workdir of onepose train)"""
+        out: str
+        """PNG file to write"""
+        window: int = 50
+        """the loss is the running mean over this many updates"""
+
+    return LoftrArgs, MatcherArgs, ExportArgs, CurveArgs
 
 
 def _preset(name: str):
@@ -246,11 +259,29 @@ def export_checkpoint(workdir: str | Path, out: str | Path, step: str = "best", 
     return path, chosen
 
 
+def _plot_curve(args) -> int:
+    from onepose_jax.eval.pictures import plot_training_curves, training_curves
+
+    log = Path(args.workdir) / "metrics.jsonl"
+    if not log.is_file():
+        raise UsageError(f"{log} not found: --workdir must be a run folder of onepose train")
+    records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    curves = training_curves(records, args.window)
+    if "loss" not in curves:
+        raise UsageError(f"{log} holds no training loss yet")
+    plot_training_curves(args.out, curves, title=Path(args.workdir).name)
+    last = {k: float(v[-1]) for k, (_, v) in curves.items()}
+    print(f"wrote {args.out} ({len(curves['loss'][0])} logged steps; last: "
+          + ", ".join(f"{k} {v:.4g}" for k, v in last.items()) + ")")
+    return 0
+
+
 def parse_args(argv: list[str]):
-    """(subcommand, its parsed dataclass: LoftrArgs, MatcherArgs or ExportArgs) of `onepose train` argv."""
+    """(subcommand, its parsed dataclass: LoftrArgs, MatcherArgs, ExportArgs or CurveArgs) of `onepose train`
+    argv."""
     if not argv or argv[0] not in NETWORKS:
         what = argv[0] if argv else ""
-        raise UsageError(f"unknown network {what!r}; use loftr, matcher or export (see onepose train --help)")
+        raise UsageError(f"unknown network {what!r}; use loftr, matcher, export or curve (see onepose train --help)")
     what, rest = argv[0], argv[1:]
     cls = dict(zip(NETWORKS, arg_classes(), strict=True))[what]
     return what, parse(cls, rest, prog=f"onepose train {what}")
@@ -267,6 +298,8 @@ def run(argv: list[str]) -> int:
 
         print(f"exported step {step} of {args.workdir} to {path} (sha256 {checkpoint_sha256(path)})")
         return 0
+    if what == "curve":
+        return _plot_curve(args)
     from onepose_jax.train.parallel import maybe_initialize_distributed
 
     maybe_initialize_distributed()  # before any JAX computation (multi-host runs)

@@ -240,6 +240,43 @@ def plot_success_curves(
     _save_figure(fig, path, dpi)
 
 
+def training_curves(records: Sequence[Mapping], window: int = 50) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Curves of a run's `metrics.jsonl` records (`train.logging`): 'loss' as the mean of the logged losses
+    over the last `window` steps at each logged step, and each validation metric (keys `val_*` without a
+    '/') at the steps it was measured. Returns name -> (steps [n], values [n])."""
+    if window < 1:
+        raise ValueError(f"window must be >= 1, got {window}")
+    train = sorted((int(r["step"]), float(r["loss"])) for r in records if r.get("loss") is not None)
+    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    if train:
+        steps, loss = (np.asarray(v) for v in zip(*train, strict=True))
+        mean = np.array([loss[(steps > s - window) & (steps <= s)].mean() for s in steps])
+        out["loss"] = (steps, mean)
+    keys = sorted({k for r in records for k in r if k.startswith("val_") and "/" not in k})
+    for key in keys:
+        pts = sorted((int(r["step"]), float(r[key])) for r in records if r.get(key) is not None)
+        out[key] = tuple(np.asarray(v) for v in zip(*pts, strict=True))
+    return out
+
+
+def plot_training_curves(path: str | os.PathLike, curves: Mapping[str, tuple[np.ndarray, np.ndarray]],
+                         title: str = "", dpi: int = 100) -> None:
+    """PNG of `training_curves`: the loss on the left axis, one panel per validation metric beside it."""
+    names = [k for k in curves if k != "loss"]
+    fig = Figure(figsize=(4 * (1 + len(names)), 3.2))
+    axes = fig.subplots(1, 1 + len(names), squeeze=False)[0]
+    if "loss" in curves:
+        axes[0].plot(*curves["loss"], color="tab:blue")
+    axes[0].set(xlabel="update", ylabel="training loss (running mean)", title=title)
+    for ax, name in zip(axes[1:], names, strict=True):
+        ax.plot(*curves[name], marker="o", color="tab:orange")
+        ax.set(xlabel="update", ylabel=name)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    _save_figure(fig, path, dpi)
+
+
 def cm_degree_curve(
     frames: Sequence[R.FrameResult], thresholds: Real[np.ndarray, " T"] | Sequence[float]
 ) -> Float[np.ndarray, " T"]:

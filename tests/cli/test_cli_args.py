@@ -224,6 +224,7 @@ def _bad_inputs(tmp: Path) -> list[tuple[list[str], int, str]]:
          "no such checkpoint folder"),
         (["evaluate-sfm", "--objects", "teapot", "--out", str(tmp / "m")], 2, "no bundled object"),
         (["train", "export", "--workdir", str(tmp), "--out", str(tmp / "x")], 1, "not a `onepose train` run"),
+        (["train", "curve", "--workdir", str(tmp), "--out", str(tmp / "x.png")], 2, "must be a run folder"),
     ]
 
 

@@ -151,3 +151,27 @@ def test_png_round_trip_keeps_rgb_order(tmp_path):
     P.write_png(tmp_path / "x.png", img)
     back = cv2.cvtColor(cv2.imread(str(tmp_path / "x.png")), cv2.COLOR_BGR2RGB)
     np.testing.assert_array_equal(back, img)
+
+
+def test_training_curves_average_the_loss_and_keep_validation_steps(tmp_path, capsys):
+    """Running mean over the window (catches an off-by-one window or unsorted steps), validation metrics at
+    their own steps (per-object keys left out), and `onepose train curve` writes the PNG from metrics.jsonl."""
+    import json
+
+    from onepose_jax.cli.main import main
+
+    records = [{"step": s, "loss": float(s)} for s in (30, 10, 20, 40)]
+    records += [{"step": 20, "val_precision": 0.5, "val_correct_per_frame/a": 3.0}, {"step": 40, "val_precision": 0.7}]
+    curves = P.training_curves(records, window=20)
+    assert sorted(curves) == ["loss", "val_precision"]
+    np.testing.assert_array_equal(curves["loss"][0], [10, 20, 30, 40])
+    np.testing.assert_allclose(curves["loss"][1], [10, 15, 25, 35])  # steps (s - 20, s]
+    np.testing.assert_array_equal(curves["val_precision"][0], [20, 40])
+    np.testing.assert_allclose(curves["val_precision"][1], [0.5, 0.7])
+    with pytest.raises(ValueError, match="window"):
+        P.training_curves(records, window=0)
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    assert main(["train", "curve", "--workdir", str(tmp_path), "--out", str(tmp_path / "c.png"), "--window", "20"]) == 0
+    img = cv2.imread(str(tmp_path / "c.png"))
+    assert img is not None and img.shape[1] > img.shape[0] and img.std() > 0
+    assert "val_precision 0.7" in capsys.readouterr().out
