@@ -242,8 +242,9 @@ def plot_success_curves(
 
 def training_curves(records: Sequence[Mapping], window: int = 50) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Curves of a run's `metrics.jsonl` records (`train.logging`): 'loss' as the mean of the logged losses
-    over the last `window` steps at each logged step, and each validation metric (keys `val_*` without a
-    '/') at the steps it was measured. Returns name -> (steps [n], values [n])."""
+    over the last `window` steps at each logged step, and each validation metric (`val/<name>` keys, as
+    `train.logging` writes them, without the per-object `val/<name>/<object>` ones) at the steps it was
+    measured. Returns name -> (steps [n], values [n])."""
     if window < 1:
         raise ValueError(f"window must be >= 1, got {window}")
     train = sorted((int(r["step"]), float(r["loss"])) for r in records if r.get("loss") is not None)
@@ -252,10 +253,10 @@ def training_curves(records: Sequence[Mapping], window: int = 50) -> dict[str, t
         steps, loss = (np.asarray(v) for v in zip(*train, strict=True))
         mean = np.array([loss[(steps > s - window) & (steps <= s)].mean() for s in steps])
         out["loss"] = (steps, mean)
-    keys = sorted({k for r in records for k in r if k.startswith("val_") and "/" not in k})
+    keys = sorted({k for r in records for k in r if k.startswith("val/") and k.count("/") == 1})
     for key in keys:
         pts = sorted((int(r["step"]), float(r[key])) for r in records if r.get(key) is not None)
-        out[key] = tuple(np.asarray(v) for v in zip(*pts, strict=True))
+        out[key[4:]] = tuple(np.asarray(v) for v in zip(*pts, strict=True))
     return out
 
 

@@ -161,7 +161,8 @@ def test_training_curves_average_the_loss_and_keep_validation_steps(tmp_path, ca
     from onepose_jax.cli.main import main
 
     records = [{"step": s, "loss": float(s)} for s in (30, 10, 20, 40)]
-    records += [{"step": 20, "val_precision": 0.5, "val_correct_per_frame/a": 3.0}, {"step": 40, "val_precision": 0.7}]
+    records += [{"step": 20, "val/val_precision": 0.5, "val/val_correct_per_frame/a": 3.0},
+                {"step": 40, "val/val_precision": 0.7}]  # as train.logging writes them
     curves = P.training_curves(records, window=20)
     assert sorted(curves) == ["loss", "val_precision"]
     np.testing.assert_array_equal(curves["loss"][0], [10, 20, 30, 40])
