@@ -17,7 +17,7 @@ WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 #: name -> sha256 of the shipped model folder
 SHIPPED: dict[str, str] = {
     "loftr_sfm_tiny": "8dd353c6aea919edbbeb4996974d3a247b4118fd9d0e0e1207380e1b23a36ab8",  # 3100 + 3600 updates, see README
-    "matcher_tiny": "82d80470a47dfb7834c412668ef5982d81690fd98f91dcd157fa9903de60d0c5",  # 600 updates (early), see README
+    "matcher_tiny": "1d37edcbbae4e35c89f7ef5986b73948718acc24873c4afab8a5525e2cf64bc4",  # 600 + 1300 updates, see README
 }
 
 

@@ -105,7 +105,9 @@ def model_dir(capture, tmp_path_factory):
 def test_batched_frames_match_as_each_frame_alone(capture, model_dir):
     """The shipped matcher on the test frames in one padded batch (3 frames -> a batch of 4) gives each frame
     the matches it gets alone (to float round-off in the pixels), and the poses that follow are the same where
-    PnP has a determined consensus (a 5-6 inlier RANSAC pose of a bad frame moves with 1e-5 px changes)."""
+    PnP reached the same consensus. The pixels agree to 1e-3 px, so a match within that of the 3.3 px inlier
+    threshold may flip, and with 10 or 11 inliers one point moves a pose by degrees: poses are compared where
+    the inlier counts are equal (a frame given another frame's matches fails the exact match-count check)."""
     from onepose_jax.eval.estimate import query_views
     from onepose_jax.eval.match_2d3d import matcher_2d3d
     from onepose_jax.nets.pretrained import load_matcher
@@ -126,10 +128,13 @@ def test_batched_frames_match_as_each_frame_alone(capture, model_dir):
     assert found > 0  # the comparison is over real matches
     one = estimate_sequence(match, seq, EstimateConfig(size=128, batch=1))
     many = estimate_sequence(match, seq, EstimateConfig(size=128, batch=4))
+    compared = 0
     for a, b in zip(one, many, strict=True):
         assert (a["frame"], a["status"], a["matches"]) == (b["frame"], b["status"], b["matches"])
-        if a["T_cam_obj"] is not None and min(a["inliers"], b["inliers"]) >= 10:
+        if a["T_cam_obj"] is not None and a["inliers"] == b["inliers"]:
             np.testing.assert_allclose(a["T_cam_obj"], b["T_cam_obj"], atol=1e-3)
+            compared += 1
+    assert compared > 0  # the pose comparison ran on at least one frame
 
 
 @pytest.mark.slow
