@@ -261,11 +261,12 @@ def export_checkpoint(workdir: str | Path, out: str | Path, step: str = "best", 
 
 def _plot_curve(args) -> int:
     from onepose_jax.eval.pictures import plot_training_curves, training_curves
+    from onepose_jax.train.logging import read_jsonl
 
     log = Path(args.workdir) / "metrics.jsonl"
     if not log.is_file():
         raise UsageError(f"{log} not found: --workdir must be a run folder of onepose train")
-    records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    records = [rec for _, rec in read_jsonl(log)]  # safe on a running run: a half-written line is skipped
     curves = training_curves(records, args.window)
     if "loss" not in curves:
         raise UsageError(f"{log} holds no training loss yet")

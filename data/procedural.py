@@ -53,7 +53,7 @@ def procedural_objects(count: int, seed: int = 0) -> list[dict]:
             texture = "plain"
         else:
             texture = f"{kind}:{photos[rng.integers(len(photos))]}"
-        entry = {"id": FIRST_ID + k, "split": "train", "name": f"p{k:03d}{(mesh or shape).replace('_', '')}",
+        entry = {"id": FIRST_ID + k, "split": "train", "name": f"p{k:03d}{mesh or shape}",
                  "shape": shape, "size_m": round(float(rng.uniform(0.08, 0.25)), 3), "texture": texture}
         # proportions: free for procedural shapes and the jenga block (a cube in its file), mild for meshes
         low = 0.35 if mesh is None or mesh == "jenga" else 0.7
@@ -71,7 +71,7 @@ def procedural_set(count: int, seed: int = 0) -> dict:
         "about": (f"{count} training objects drawn at random (shape, size, proportions, material) from the "
                   f"training pool by onepose_jax.data.procedural (--count {count} --seed {seed}); no validation "
                   "photograph or mesh. Render with `onepose render --set procedural --out DIR`."),
-        "seed": 0,
+        "seed": 0,  # the render seed (scenes, paths, noise), not the generator's
         "preset": "default",
         "objects": procedural_objects(count, seed),
     }

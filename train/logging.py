@@ -32,22 +32,26 @@ def _summary_writer(logdir: Path) -> Any | None:
     return SummaryWriter(str(logdir))
 
 
+def read_jsonl(path: str | os.PathLike) -> list[tuple[str, dict]]:
+    """(line, record) of each whole line of a metrics file, in order; blank lines and a line cut by SIGKILL
+    mid-write are skipped, so a running or killed run reads cleanly."""
+    out = []
+    for line in Path(path).read_text().splitlines():
+        if not line.strip():
+            continue
+        try:
+            out.append((line, json.loads(line)))
+        except json.JSONDecodeError:
+            continue
+    return out
+
+
 def truncate_jsonl(path: str | os.PathLike, *, max_step: int) -> None:
     """Keep only the lines of a metrics file whose "step" is <= max_step (atomic rewrite)."""
     path = Path(path)
     if not path.exists():
         return
-    kept = []
-    for line in path.read_text().splitlines():
-        if not line.strip():
-            continue
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            # a line cut by SIGKILL mid-write: drop it
-            continue
-        if int(rec.get("step", -1)) <= max_step:
-            kept.append(line)
+    kept = [line for line, rec in read_jsonl(path) if int(rec.get("step", -1)) <= max_step]
     atomic_write_text(path, "".join(k + "\n" for k in kept))
 
 

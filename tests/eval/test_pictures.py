@@ -171,7 +171,8 @@ def test_training_curves_average_the_loss_and_keep_validation_steps(tmp_path, ca
     np.testing.assert_allclose(curves["val_precision"][1], [0.5, 0.7])
     with pytest.raises(ValueError, match="window"):
         P.training_curves(records, window=0)
-    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    # the last line is cut mid-write, as a killed or still running run leaves it: skipped
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records) + '{"step": 50, "lo')
     assert main(["train", "curve", "--workdir", str(tmp_path), "--out", str(tmp_path / "c.png"), "--window", "20"]) == 0
     img = cv2.imread(str(tmp_path / "c.png"))
     assert img is not None and img.shape[1] > img.shape[0] and img.std() > 0

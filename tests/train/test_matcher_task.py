@@ -198,8 +198,8 @@ def test_sfm_mode_queries_the_model_images_with_their_tracks(capture, saved_mode
 
 
 def test_depth_mode_queries_every_frame_against_a_saved_model(capture, saved_model):
-    """A saved model with --task.observed depth (the recipe of the shipped matcher: models of the reference
-    sequence, queries from both): every frame of every sequence is a query, and a point is observed exactly
+    """A saved model with --task.observed depth (queries from every sequence against a model of one: the
+    "v2" run of nets/weights/README.md): every frame of every sequence is a query, and a point is observed exactly
     when the depth test of its view keeps it (catches tracks leaking in, or the wrong frame's depth)."""
     from onepose_jax.data.onepose import read_object
     from onepose_jax.data.views import RenderedViews
