@@ -48,6 +48,10 @@ class RenderArgs:
     """no noise, blur or exposure changes"""
     no_occluder: bool = False
     """no occluding post in the test sequences"""
+    relight: int = 0
+    """instead of the captures, write this many re-renders of each object's reference sequence (same camera
+    path and frames, other background, lighting and occluders: `<name>-1-relit<k>`), the 2D-3D matcher's
+    lighting variants (`onepose train matcher --task.relit`); same preset and seed as the captures"""
 
 
 def parse_args(argv: list[str]) -> RenderArgs:
@@ -106,6 +110,8 @@ def run(argv: list[str]) -> int:
     args = parse_args(argv)
     if args.jobs is not None and args.jobs < 1:
         raise UsageError(f"--jobs must be >= 1, got {args.jobs}")
+    if args.relight < 0:
+        raise UsageError(f"--relight must be >= 0, got {args.relight}")
     from onepose_jax.data.synth import load_bundled, render_set
 
     bundle = load_bundled(args.set)
@@ -118,7 +124,8 @@ def run(argv: list[str]) -> int:
 
     start = time.perf_counter()
     rows = []
-    for obj, summary in render_set(objects, out, seed=seed, config=config, jobs=args.jobs):
+    for obj, summary in render_set(objects, out, seed=seed, config=config, jobs=args.jobs,
+                                     relight=args.relight):
         summary.update(split=obj.split, textured=obj.spec.textured)
         rows.append(summary)
         seqs = ", ".join(f"{s['sequence']} {s['frames']}f {s['background']}/{s['lighting']}"
@@ -129,7 +136,7 @@ def run(argv: list[str]) -> int:
     total = time.perf_counter() - start
     split = {k: [o.dir_name for o in objects if o.split == k] for k in ("train", "val")}
     manifest = {"set": bundle.name, "seed": seed, "preset": preset, "split": split, "objects": rows,
-                "seconds": round(total, 2)}
+                "seconds": round(total, 2), **({"relight": args.relight} if args.relight else {})}
     tmp = out / "render_summary.json.tmp"
     tmp.write_text(json.dumps(manifest, indent=1))
     tmp.replace(out / "render_summary.json")

@@ -10,6 +10,10 @@ scene choices). Per sequence ``<name>-1`` (reference) and ``<name>-2`` (test), w
 ``CaptureConfig.crop_depth`` also ``depth_crop/`` and ``mask_crop/`` (the same at the crops, K_crop).
 
 The test sequence differs from the reference one in background, lighting and camera path.
+
+``relight_capture`` writes another kind of folder: re-renders of the reference sequence (``<name>-1-relit<k>``),
+the same camera path and frames under other backgrounds, lighting and occluders, so a frame's SfM ground truth
+holds in each re-render (training data for lighting-invariant 2D-3D matching, `train.matcher_task`).
 """
 
 from __future__ import annotations
@@ -163,9 +167,12 @@ def _mask_png(label: np.ndarray) -> np.ndarray:
 
 
 def render_sequence(renderer: Renderer, model: RenderObject, plan: SequencePlan, seq_dir: Path,
-                    config: CaptureConfig, *, frames: int | None = None) -> dict:
+                    config: CaptureConfig, *, frames: int | None = None, scene_seed: list[int] | None = None) -> dict:
     """Render and write one sequence of ``frames`` frames (None = ``config.frames``); returns a summary dict
-    (frames, scene choices, mean box size)."""
+    (frames, scene choices, mean box size).
+
+    ``plan.seed`` draws the camera path, then the scene, lighting and degradations; with ``scene_seed`` those
+    come from ``scene_seed`` instead, so two sequences of one ``plan.seed`` share the path exactly."""
     from .arkit import write_intrinsics_txt
     from .crop import crop_from_corners
     from .onepose import write_frame
@@ -179,6 +186,8 @@ def render_sequence(renderer: Renderer, model: RenderObject, plan: SequencePlan,
     fov_y = 2 * np.arctan(0.5 * h / K[1, 1])
     n = config.frames if frames is None else frames
     poses = handheld_path(rng, n, radius=radius, fov_y=fov_y, config=config.path)
+    if scene_seed is not None:
+        rng = np.random.default_rng(list(scene_seed))
     far_cam = float(np.linalg.norm(poses[:, :3, 3], axis=1).max())
     scene = background(plan.background, rng, floor_z=floor_z, keep_out=far_cam + 0.05, photos=config.backdrops)
     if plan.occluder:
@@ -216,6 +225,52 @@ def render_sequence(renderer: Renderer, model: RenderObject, plan: SequencePlan,
         widths.append(float(bc.box[2] - bc.box[0]))
     return {"sequence": plan.name, "frames": int(len(poses)), "background": plan.background,
             "lighting": plan.lighting, "occluder": plan.occluder, "mean_box_width_px": float(np.mean(widths))}
+
+
+def plan_relit(spec: ObjectSpec, seed: int, variants: int) -> list[tuple[SequencePlan, list[int]]]:
+    """(plan, scene seed) of each of ``variants`` re-renders of the reference sequence of ``plan_sequences``: the
+    plan keeps the reference's path seed; background and lighting differ from the reference's (cycling
+    through the others from a seeded start), each has an occluder with probability 1/2, and its own scene
+    seed. Deterministic in (spec name, seed)."""
+    if variants < 1:
+        raise ValueError(f"variants must be >= 1, got {variants}")
+    ref = plan_sequences(spec, seed)[0]
+    rng = np.random.default_rng(ref.seed + [0])
+    bgs = [b for b in BACKGROUNDS if b != ref.background]
+    lts = [t for t in LIGHTINGS if t != ref.lighting]
+    b0, l0 = int(rng.integers(len(bgs))), int(rng.integers(len(lts)))
+    return [(SequencePlan(f"{ref.name}-relit{k + 1}", bgs[(b0 + k) % len(bgs)], lts[(l0 + k) % len(lts)],
+                          bool(rng.random() < 0.5), ref.seed), ref.seed + [100 + k + 1])
+            for k in range(variants)]
+
+
+def relight_capture(spec: ObjectSpec, obj_dir: str | Path, *, seed: int, variants: int,
+                    config: CaptureConfig = PRESETS["default"], renderer: Renderer | None = None) -> dict:
+    """Write ``variants`` re-renders of the reference sequence of ``render_capture(spec, seed=seed,
+    config=config)`` into ``obj_dir`` as sequences ``<name>-1-relit<k>`` (``plan_relit``), with the object's
+    box and a render.json; same files as the reference for poses and intrinsics, other images, depth and
+    masks. Returns a summary dict as ``render_capture``'s."""
+    from .onepose import write_box
+
+    obj_dir = Path(obj_dir)
+    obj_dir.mkdir(parents=True, exist_ok=True)
+    model = build_object(spec)
+    plans = plan_relit(spec, seed, variants)
+    own = renderer is None
+    renderer = Renderer() if own else renderer
+    try:
+        write_box(obj_dir, model.box3d_corners)
+        seqs = [render_sequence(renderer, model, p, obj_dir / p.name, config, scene_seed=s) for p, s in plans]
+    finally:
+        if own:
+            renderer.release()
+    meta = {"spec": asdict(spec), "seed": int(seed), "textured": spec.textured, "extent_m": model.extent.tolist(),
+            "config": asdict(config), "relit_of": asdict(plan_sequences(spec, seed)[0]),
+            "sequences": [dict(asdict(p), scene_seed=s) for p, s in plans]}
+    tmp = obj_dir / "render.json.tmp"
+    tmp.write_text(json.dumps(meta, indent=1, sort_keys=True))
+    tmp.replace(obj_dir / "render.json")
+    return {"object": obj_dir.name, "extent_m": [round(v, 4) for v in model.extent.tolist()], "sequences": seqs}
 
 
 def object_dir_name(index: int, spec: ObjectSpec) -> str:
@@ -292,14 +347,17 @@ def _worker_init(raster_threads: int) -> None:
 
 
 def _render_timed(spec: ObjectSpec, obj_dir: Path, seed: int, config: CaptureConfig,
-                  renderer: Renderer | None = None) -> dict:
+                  renderer: Renderer | None = None, relight: int = 0) -> dict:
     global _WORKER_RENDERER
     if renderer is None:
         if _WORKER_RENDERER is None:
             _WORKER_RENDERER = Renderer()
         renderer = _WORKER_RENDERER
     t0 = time.perf_counter()
-    summary = render_capture(spec, obj_dir, seed=seed, config=config, renderer=renderer)
+    if relight:
+        summary = relight_capture(spec, obj_dir, seed=seed, variants=relight, config=config, renderer=renderer)
+    else:
+        summary = render_capture(spec, obj_dir, seed=seed, config=config, renderer=renderer)
     summary["seconds"] = round(time.perf_counter() - t0, 2)
     return summary
 
@@ -313,8 +371,10 @@ def for_split(config: CaptureConfig, split: str) -> CaptureConfig:
 
 
 def render_set(objects: Sequence[BundledObject], out: str | Path, *, seed: int,
-               config: CaptureConfig = PRESETS["default"], jobs: int | None = None) -> Iterator[tuple[BundledObject, dict]]:
-    """Render objects into ``out/<dir_name>`` with ``jobs`` processes (None = ``auto_jobs``).
+               config: CaptureConfig = PRESETS["default"], jobs: int | None = None,
+               relight: int = 0) -> Iterator[tuple[BundledObject, dict]]:
+    """Render objects into ``out/<dir_name>`` with ``jobs`` processes (None = ``auto_jobs``); with ``relight``
+    > 0, ``relight`` re-renders of each one's reference sequence instead (``relight_capture``).
 
     Yields (object, summary dict with 'seconds') in the order of ``objects``, each as soon as it and all
     before it are done. Every object's files depend only on its spec, the seed and the config (the scene
@@ -329,7 +389,8 @@ def render_set(objects: Sequence[BundledObject], out: str | Path, *, seed: int,
     if jobs <= 1:
         with Renderer() as renderer:
             for obj in objects:
-                yield obj, _render_timed(obj.spec, out / obj.dir_name, seed, for_split(config, obj.split), renderer)
+                yield obj, _render_timed(obj.spec, out / obj.dir_name, seed, for_split(config, obj.split), renderer,
+                                         relight)
         return
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
@@ -337,8 +398,8 @@ def render_set(objects: Sequence[BundledObject], out: str | Path, *, seed: int,
     threads = max(1, cpu_count() // jobs)
     with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
                              initargs=(threads,)) as pool:
-        futures = [pool.submit(_render_timed, obj.spec, out / obj.dir_name, seed, for_split(config, obj.split))
-                   for obj in objects]
+        futures = [pool.submit(_render_timed, obj.spec, out / obj.dir_name, seed, for_split(config, obj.split),
+                               None, relight) for obj in objects]
         try:
             for obj, fut in zip(objects, futures, strict=True):
                 yield obj, fut.result()

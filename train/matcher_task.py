@@ -12,6 +12,7 @@ one occlusion rule, `ops.geometry.points_visible`) form its 2D-3D assignment (`o
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -48,6 +49,11 @@ class MatcherTaskConfig:
     its K replaced by H K). pad: "mask" pads clouds with masked points (`valid3d`); "random" is the reference's
     padding with random points U(-0.5, 0.5)^3 m and descriptors of ones that the network sees as real (they
     also enter the point normalisation, so a cloud is normalised differently in training and at inference).
+    relit: folders of re-rendered reference sequences (`onepose render --relight K`, `data.synth.relight_capture`):
+    `<folder>/<capture folder name>/<sequence>-relit<k>` holds sequence `<sequence>`'s frames, same poses, under
+    another background, lighting and occluder. In "sfm" mode each query is then drawn uniformly from its frame
+    and the frame's re-renders; a re-render sees the points of the frame's tracks less those its depth test
+    hides (an occluder). Captures without re-renders keep their own frames only.
 
     val_captures / val_models: held-out objects (and their saved models, one per capture; default: ground-truth
     models) whose test sequence validates: `val_frames` frames each, 2D-3D match precision at `val_px` under the
@@ -69,6 +75,7 @@ class MatcherTaskConfig:
     observed: Literal["auto", "sfm", "depth"] = "auto"
     warp: bool = True
     pad: Literal["mask", "random"] = "mask"
+    relit: tuple[str, ...] = ()
     val_captures: tuple[str, ...] = ()
     val_models: tuple[str, ...] = ()
     val_frames: int = 8
@@ -178,7 +185,10 @@ class MatcherSamples:
         self.config = config
         self.objects = []  # (views, ObjectModel)
         self.queries = []  # (object, sequence, frame, indices of the observed points or None: depth test)
+        self.relit = []  # per object: {sequence: [(RenderedViews, sequence) re-rendering it]}
         mode = config.observed if config.observed != "auto" else ("sfm" if config.models else "depth")
+        if config.relit and mode != "sfm":
+            raise ValueError("--task.relit re-renders the model's reference images: it needs --task.observed sfm")
         for o, obj_dir in enumerate(capture_dirs):
             capture = read_object(obj_dir)
             views = RenderedViews(capture.sequence_dirs)
@@ -190,6 +200,7 @@ class MatcherSamples:
                                                 visibility_rel=config.visibility_rel, seed=(config.data_seed, o))
                 model = ground_truth_model(views, loftr, gt_cfg)
             self.objects.append((views, model))
+            self.relit.append(_relit_sequences(capture.path.name, views, config.relit))
             if mode == "depth":
                 for s, seq in enumerate(views.sequences):
                     self.queries += [(o, s, i, None) for i in range(len(seq))]
@@ -204,6 +215,9 @@ class MatcherSamples:
             if not model.frames:
                 raise ValueError(f"object model of {obj_dir} lists no reference images: --task.observed sfm "
                                  "needs its tracks (use --task.observed depth)")
+        if config.relit and not any(self.relit):
+            raise ValueError(f"--task.relit {' '.join(config.relit)}: no re-rendered sequence of any of the "
+                             f"{len(capture_dirs)} captures there (write them with onepose render --relight K)")
 
     def __len__(self) -> int:
         return len(self.queries) * (2 if self.config.warp else 1)
@@ -223,12 +237,17 @@ class MatcherSamples:
         warped = cfg.warp and k % 2 == 1
         o, s, i, seen = self.queries[k // 2 if cfg.warp else k]
         views, model = self.objects[o]
-        q = views.view(s, i, cfg.size)
+        alts = self.relit[o].get(s, [])
+        pick = int(rng.integers(len(alts) + 1)) if alts else 0  # no draw without re-renders: same samples
+        q = views.view(s, i, cfg.size) if pick == 0 else alts[pick - 1][0].view(alts[pick - 1][1], i, cfg.size)
         observed = np.zeros(model.num_points, bool)
         if seen is None:
             observed = points_visible(model.points, q["T_cam_obj"], q["K"], q["depth"], rel_thr=cfg.visibility_rel)[1]
         else:
             observed[seen] = True
+            if pick:  # the re-render's occluder may hide some of the frame's points
+                observed &= points_visible(model.points, q["T_cam_obj"], q["K"], q["depth"],
+                                           rel_thr=cfg.visibility_rel)[1]
         rows = _point_rows(observed, cfg.max_points, rng)
         pts, dc, df = model.points[rows], model.desc_coarse[rows], model.desc_fine[rows]
         obs = np.zeros(cfg.max_points, bool)
@@ -249,6 +268,33 @@ class MatcherSamples:
                 "desc3d_fine": np.concatenate([df, np.full((n_pad, df.shape[1]), pad_val)]).astype(np.float32),
                 "valid3d": valid, "observed": obs, "K": K.astype(np.float32),
                 "T_cam_obj": q["T_cam_obj"].astype(np.float32)}
+
+
+def _relit_sequences(name: str, views, folders: Sequence[str]) -> dict[int, list]:
+    """{sequence index of `views`: [(RenderedViews, sequence index) of each re-render of it]} found in
+    `folders` under the capture folder `name` (see `MatcherTaskConfig.relit`); a re-render must hold the same
+    frames with the same poses and crop intrinsics, or ValueError names it."""
+    from onepose_jax.data.onepose import read_object
+    from onepose_jax.data.views import RenderedViews
+
+    by_name = {seq.path.name: s for s, seq in enumerate(views.sequences)}
+    out: dict[int, list] = {}
+    for folder in folders:
+        obj = Path(folder) / name
+        if not obj.is_dir():
+            continue
+        relit = RenderedViews(read_object(obj).sequence_dirs)
+        for j, seq in enumerate(relit.sequences):
+            base = seq.path.name.rsplit("-relit", 1)[0]
+            if base == seq.path.name or base not in by_name:
+                raise ValueError(f"{seq.path}: not a re-render (<sequence>-relit<k>) of a sequence of capture {name}")
+            ref = views.sequences[by_name[base]]
+            if (seq.names != ref.names or not np.allclose(seq.T_cam_obj, ref.T_cam_obj, rtol=0, atol=1e-9)
+                    or not np.allclose(seq.K_crop, ref.K_crop, rtol=0, atol=1e-9)):
+                raise ValueError(f"{seq.path}: its frames, poses or crop intrinsics differ from {ref.path}'s: "
+                                 "a re-render of another capture or seed?")
+            out.setdefault(by_name[base], []).append((relit, j))
+    return out
 
 
 def _point_rows(observed: np.ndarray, size: int, rng: np.random.Generator) -> np.ndarray:

@@ -1,7 +1,7 @@
 """Rendered captures: the OnePose reader accepts them, their ground truth is exact, same seed same files."""
 
 import json
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import cv2
@@ -325,3 +325,40 @@ def test_auto_jobs_one_per_cpu_for_real_work_one_for_tiny_sets():
     assert auto_jobs(15, PRESETS["default"]) == min(cpu_count(), 15)
     assert auto_jobs(1, PRESETS["default"]) == 1
     assert 1 <= auto_jobs(1000, PRESETS["default"]) == cpu_count()
+
+
+def test_relit_sequences_share_the_reference_path_under_other_scenes(tmp_path, renderer, capture):
+    """`relight_capture`: each re-render holds the reference sequence's frames with byte-identical poses and
+    crop intrinsics (so the frame's SfM ground truth holds), other images and another background and lighting
+    than the reference's; same seed, same files. Catches a path drawn after the scene (poses would differ)
+    and a re-render that is the reference again."""
+    from onepose_jax.data.synth import plan_relit, relight_capture
+
+    out = tmp_path / "relit" / capture.name
+    summary = relight_capture(SPEC, out, seed=5, variants=2, config=TINY, renderer=renderer)
+    assert [s["sequence"] for s in summary["sequences"]] == ["duck-1-relit1", "duck-1-relit2"]
+    obj = op.read_object(out)
+    assert [p.name for p in obj.sequence_dirs] == ["duck-1-relit1", "duck-1-relit2"]
+    ref, files = _files(capture / "duck-1"), [_files(p) for p in obj.sequence_dirs]
+    meta = json.loads((out / "render.json").read_text())
+    ref_plan = json.loads((capture / "render.json").read_text())["sequences"][0]
+    assert meta["relit_of"] == ref_plan
+    for f, plan in zip(files, meta["sequences"], strict=True):
+        assert f.keys() == ref.keys()
+        for k in ref:
+            if k.startswith(("poses_ba/", "intrin_ba/", "intrin/", "reproj_box/", "intrinsics.txt")):
+                assert f[k] == ref[k], k
+            elif k.startswith(("color/", "color_full/", "depth/")):
+                assert f[k] != ref[k], k
+            else:  # the object's visible part: the reference's, less what an occluder hides
+                mask, ref_mask = (cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_UNCHANGED) for b in (f[k], ref[k]))
+                assert k.startswith("mask/") and not (mask & ~ref_mask).any() and mask.any(), k
+        assert plan["background"] != ref_plan["background"] and plan["lighting"] != ref_plan["lighting"]
+    assert files[0]["color/0.png"] != files[1]["color/0.png"]
+    again = tmp_path / "again"
+    relight_capture(SPEC, again, seed=5, variants=2, config=TINY, renderer=renderer)
+    assert _files(again) == _files(out)
+    # render.json records the plans; asking for more variants keeps the first ones
+    assert [dict(asdict(p), scene_seed=s) for p, s in plan_relit(SPEC, 5, 3)[:2]] == meta["sequences"]
+    with pytest.raises(ValueError, match="variants must be >= 1"):
+        plan_relit(SPEC, 5, 0)

@@ -94,17 +94,35 @@ def test_supervision_3d_drops_points_behind_the_camera_and_checks_shapes(uncheck
         supervision_3d(X, K, jnp.eye(3), (64, 64))
 
 
-@pytest.fixture(scope="module")
-def capture(tmp_path_factory):
-    """One rendered object (two sequences of 8 frames, clean images) written by data/synth."""
-    from onepose_jax.data.synth import PRESETS, load_bundled, render_capture
+def _capture_spec_config():
+    from onepose_jax.data.synth import PRESETS, load_bundled
 
     spec = next(o.spec for o in load_bundled().objects if o.spec.name == "cereal")
     cfg = dataclasses.replace(PRESETS["tiny"], frames=8, test_frames=None, full_size=(200, 150), crop_size=96,
                               degrade=0.0)
+    return spec, cfg
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    """One rendered object (two sequences of 8 frames, clean images) written by data/synth."""
+    from onepose_jax.data.synth import render_capture
+
+    spec, cfg = _capture_spec_config()
     out = tmp_path_factory.mktemp("cap") / "0002-cereal"
     render_capture(spec, out, seed=3, config=cfg)
     return out
+
+
+@pytest.fixture(scope="module")
+def relit(capture, tmp_path_factory):
+    """A folder with two re-renders of the capture's reference sequence (`onepose render --relight 2`)."""
+    from onepose_jax.data.synth import relight_capture
+
+    spec, cfg = _capture_spec_config()
+    root = tmp_path_factory.mktemp("relit")
+    relight_capture(spec, root / capture.name, seed=3, variants=2, config=cfg)
+    return root
 
 
 def calibrated_loftr(capture, seed: int = 0) -> LoFTR:
@@ -219,6 +237,65 @@ def test_depth_mode_queries_every_frame_against_a_saved_model(capture, saved_mod
         seen = points_visible(model.points, q["T_cam_obj"], q["K"], q["depth"], rel_thr=cfg.visibility_rel)[1]
         np.testing.assert_array_equal(b["observed"][k], seen[rows])
         assert 0 < b["observed"][k].sum() < model.num_points
+
+
+def test_relit_queries_are_the_frame_or_a_re_render_seeing_the_frame_tracks(capture, saved_model, relit, tmp_path):
+    """--task.relit: a query is drawn from its frame and the frame's re-renders (all three reached), with the
+    frame's pose, and sees the frame's tracks less what the re-render's depth test hides. Catches a re-render
+    of another frame, tracks not restricted by an occluder, and re-renders never drawn."""
+    import shutil
+
+    import cv2
+    from onepose_jax.data.onepose import read_object
+    from onepose_jax.data.synth import relight_capture
+    from onepose_jax.data.views import RenderedViews
+    from onepose_jax.ops.geometry import points_visible
+    from onepose_jax.sfm.object_model import ObjectModel
+
+    k, i = 1, 2  # the second reference image is frame 2 (every 2nd frame)
+    # an occluder in front of the left half of the first re-render's frame (its rendered posts stand beside
+    # this small object): the depth maps say so
+    shutil.copytree(relit, tmp_path / "relit")
+    depth_png = tmp_path / "relit" / capture.name / "cereal-1-relit1" / "depth" / f"{i}.png"
+    depth = cv2.imread(str(depth_png), cv2.IMREAD_UNCHANGED)
+    depth[:, : depth.shape[1] // 2] = 500  # 5 cm from the camera
+    cv2.imwrite(str(depth_png), depth)
+    model = ObjectModel.load(saved_model)
+    cfg = dataclasses.replace(TASK, models=(str(saved_model),), warp=False, max_points=model.num_points,
+                              relit=(str(tmp_path / "relit"),))
+    src = MatcherSamples([capture], None, cfg)
+    assert len(src) == len(model.frames) == 4  # the same queries as without re-renders
+    views = RenderedViews(read_object(capture).sequence_dirs)
+    alt = RenderedViews(read_object(tmp_path / "relit" / capture.name).sequence_dirs)
+    candidates = {"frame": views.view(0, i, S), "relit1": alt.view(0, i, S), "relit2": alt.view(1, i, S)}
+    drawn = set()
+    for seed in range(30):
+        b = src.load(np.array([k]), np.array([[seed, 0, 0]]))
+        which = [n for n, v in candidates.items() if np.array_equal(b["image"][0], v["image"].astype(np.float32))]
+        assert len(which) == 1
+        drawn.add(which[0])
+        q = candidates[which[0]]
+        np.testing.assert_array_equal(b["T_cam_obj"][0], candidates["frame"]["T_cam_obj"].astype(np.float32))
+        expected = np.zeros(model.num_points, bool)
+        expected[model.observed_in(k)] = True
+        if which[0] != "frame":
+            expected &= points_visible(model.points, q["T_cam_obj"], q["K"], q["depth"], rel_thr=cfg.visibility_rel)[1]
+        np.testing.assert_array_equal(b["observed"][0], expected)  # max_points = all points, in model order
+        assert expected.any()
+        hidden = len(model.observed_in(k)) - int(expected.sum())
+        assert (hidden > 0) == (which[0] == "relit1"), (which, hidden)
+    assert drawn == set(candidates)
+    plain = MatcherSamples([capture], None, dataclasses.replace(cfg, relit=()))
+    np.testing.assert_array_equal(plain.load(np.array([k]), np.zeros((1, 3), np.int64))["image"][0],
+                                  candidates["frame"]["image"].astype(np.float32))
+    with pytest.raises(ValueError, match="needs --task.observed sfm"):
+        MatcherSamples([capture], None, dataclasses.replace(cfg, observed="depth"))
+    with pytest.raises(ValueError, match="no re-rendered sequence"):
+        MatcherSamples([capture], None, dataclasses.replace(cfg, relit=(str(tmp_path),)))
+    spec, render_cfg = _capture_spec_config()
+    relight_capture(spec, tmp_path / "seed4" / capture.name, seed=4, variants=1, config=render_cfg)
+    with pytest.raises(ValueError, match="poses or crop intrinsics differ"):
+        MatcherSamples([capture], None, dataclasses.replace(cfg, relit=(str(tmp_path / "seed4"),)))
 
 
 def test_warped_samples_and_random_padding(capture, saved_model):
