@@ -52,10 +52,17 @@ def reprojection_errors(points_obj: Float[np.ndarray, "k 3"], pixels: Float[np.n
     return np.where(z > 0, err, np.inf)
 
 
+#: pixel radii of the error breakdown: 8 px is one coarse cell of the matcher (its coarse stage picked the
+#: point's cell or a neighbour), 1 and 3 px are the fine stage's accuracy
+WITHIN_PX = (1.0, 3.0, 8.0)
+
+
 def match_quality_2d3d(match: Matcher2D3D, queries: Sequence[Query2D3D], px: float = 3.0) -> dict[str, Any]:
-    """Run `match` on every query; returns {"per_frame": [{name, matches, correct, precision, seconds}],
+    """Run `match` on every query; returns {"per_frame": [{name, matches, correct, precision, seconds, within}],
     "summary": {frames, matches, correct, precision (over all matches; 0 without any), matches_per_frame,
-    correct_per_frame, seconds_per_frame}}."""
+    correct_per_frame, seconds_per_frame, within}}. `within` breaks the errors down: per frame the number of
+    matches within each radius of `WITHIN_PX` ({"1": n, "3": n, "8": n}), in the summary their share of all
+    matches."""
     if not queries:
         raise ValueError("match_quality_2d3d needs at least one query view")
     rows = []
@@ -66,13 +73,19 @@ def match_quality_2d3d(match: Matcher2D3D, queries: Sequence[Query2D3D], px: flo
         err = reprojection_errors(pts, pix, q.K, q.T_cam_obj)
         n, c = int(len(err)), int(np.sum(err < px))
         rows.append({"name": q.name, "matches": n, "correct": c, "precision": c / n if n else 0.0,
-                     "seconds": seconds})
+                     "seconds": seconds, "within": {f"{t:g}": int(np.sum(err < t)) for t in WITHIN_PX}})
     n = sum(r["matches"] for r in rows)
     c = sum(r["correct"] for r in rows)
     summary = {"frames": len(rows), "matches": n, "correct": c, "precision": c / n if n else 0.0,
                "matches_per_frame": n / len(rows), "correct_per_frame": c / len(rows),
-               "seconds_per_frame": float(np.mean([r["seconds"] for r in rows]))}
+               "seconds_per_frame": float(np.mean([r["seconds"] for r in rows])), "within": _within_share(rows)}
     return {"per_frame": rows, "summary": summary}
+
+
+def _within_share(rows: list[dict]) -> dict[str, float]:
+    """Share of all matches of `rows` within each radius of their `within` counts (0 without matches)."""
+    n = sum(r["matches"] for r in rows)
+    return {t: sum(r["within"][t] for r in rows) / n if n else 0.0 for t in rows[0]["within"]}
 
 
 def heldout_queries(capture_dir: str | Path, n: int, size: int, sequence: int = -1) -> list[Query2D3D]:
@@ -203,7 +216,7 @@ def sift_matcher_2d3d(points: Float[np.ndarray, "P 3"], descriptors: Float[np.nd
 def _summed(rows: list[dict]) -> dict[str, float]:
     n, c = sum(r["matches"] for r in rows), sum(r["correct"] for r in rows)
     return {"frames": len(rows), "precision": c / n if n else 0.0, "matches_per_frame": n / len(rows),
-            "correct_per_frame": c / len(rows)}
+            "correct_per_frame": c / len(rows), "within": _within_share(rows)}
 
 
 def evaluate_objects(captures: Sequence[str | Path], models: Sequence[str | Path], matcher, work: str | Path, *,
@@ -239,7 +252,8 @@ def evaluate_objects(captures: Sequence[str | Path], models: Sequence[str | Path
         for method, match in methods.items():
             rows = match_quality_2d3d(match, queries, px)["per_frame"]
             per_frame[method] += [{**r, "object": name, "class": classes[name]} for r in rows]
-    out: dict[str, Any] = {"per_frame": per_frame, "objects": {}, "classes": {}, "sift_points": sift_points}
+    out: dict[str, Any] = {"per_frame": per_frame, "objects": {}, "classes": {}, "sift_points": sift_points,
+                           "px": px}
     for method, rows in per_frame.items():
         for key, field in (("objects", "object"), ("classes", "class")):
             groups: dict[str, list] = {}
@@ -250,14 +264,18 @@ def evaluate_objects(captures: Sequence[str | Path], models: Sequence[str | Path
 
 
 def table(results: dict[str, Any]) -> str:
-    """Markdown table of `evaluate_objects`' figures: per object, then per texture class, each method a row."""
-    lines = ["| object | method | precision@3px | matches / frame | correct / frame |", "| --- | --- | --- | --- | --- |"]
+    """Markdown table of `evaluate_objects`' figures: per object, then per texture class, each method a row;
+    the last column is the error breakdown (`WITHIN_PX`: share of the matches within 1 / 3 / 8 px)."""
+    radii = " / ".join(f"{t:g}" for t in WITHIN_PX)
+    lines = [f"| object | method | precision@{results.get('px', 3.0):g}px | matches / frame | correct / frame | "
+             f"within {radii} px |", "| --- | --- | --- | --- | --- | --- |"]
     for key in ("objects", "classes"):
         names = sorted(next(iter(results[key].values())))
         for name in names:
             for method, groups in results[key].items():
                 f = groups[name]
                 label = name if key == "objects" else f"**{name}**"
+                within = " / ".join(f"{v:.2f}" for v in f["within"].values()) if f["matches_per_frame"] else "-"
                 lines.append(f"| {label} | {method} | {f['precision']:.3f} | {f['matches_per_frame']:.1f} | "
-                             f"{f['correct_per_frame']:.1f} |")
+                             f"{f['correct_per_frame']:.1f} | {within} |")
     return "\n".join(lines)

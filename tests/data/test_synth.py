@@ -179,6 +179,18 @@ def test_cli_renders_and_reader_accepts(tmp_path, capsys):
     assert "test_frames must be >= 1" in capsys.readouterr().err
 
 
+def test_cli_relight_writes_re_renders_of_the_reference_sequence(tmp_path, capsys):
+    out = tmp_path / "relit"
+    assert render_cli(["--out", str(out), "--objects", "cereal", "--frames", "2", "--preset", "tiny", "--jobs", "1",
+                       "--relight", "2"]) == 0
+    assert "cereal-1-relit1 2f" in capsys.readouterr().out
+    obj = op.read_object(out / "0002-cereal-textured")
+    assert [p.name for p in obj.sequence_dirs] == ["cereal-1-relit1", "cereal-1-relit2"]
+    assert json.loads((out / "render_summary.json").read_text())["relight"] == 2
+    assert render_cli(["--out", str(out), "--relight", "-1"]) == 2
+    assert "--relight must be >= 0" in capsys.readouterr().err
+
+
 def test_backgrounds_and_occluders_draw_their_photographs_from_the_given_pool():
     from onepose_jax.data.objects import load_photo
     from onepose_jax.data.scenes import background, occluder

@@ -48,6 +48,9 @@ def test_figures_of_a_matcher_with_known_errors():
     s = r["summary"]
     assert s["frames"] == 2 and s["matches"] == 100 and s["correct"] == 85
     assert s["precision"] == pytest.approx(0.85) and s["correct_per_frame"] == 42.5 and s["matches_per_frame"] == 50
+    # the breakdown: exact matches within 1 px, the 2.8 px ones within 3, the 3.5 px ones within 8
+    assert [f["within"] for f in r["per_frame"]] == [{"1": 35, "3": 45, "8": 50}, {"1": 30, "3": 40, "8": 50}]
+    assert s["within"] == {"1": pytest.approx(0.65), "3": pytest.approx(0.85), "8": 1.0}
     match.calls = 0
     assert match_quality_2d3d(match, queries, px=2.0)["summary"]["correct"] == 85 - 20  # the 2.8 px ones
 

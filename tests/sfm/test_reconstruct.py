@@ -340,9 +340,12 @@ def test_2d3d_match_quality_of_a_matcher_and_sift_on_the_test_frames(small_captu
         f = res["objects"][method][name]
         assert f == res["classes"][method]["textured"] and f["frames"] == 2
         assert f["correct_per_frame"] == sum(r["correct"] for r in rows) / 2 <= f["matches_per_frame"]
+        w = f["within"]  # the breakdown's 3 px share is the precision at 3 px
+        assert w["1"] <= w["3"] == pytest.approx(f["precision"]) and w["3"] <= w["8"] <= 1.0
     # threshold 0: the untrained matcher returns its mutual nearest neighbours, some of them
     assert res["objects"]["ours"][name]["matches_per_frame"] > 0
     assert f"| {name} | ours |" in table(res) and "| **textured** | sift |" in table(res)
+    assert "| precision@3px |" in table(res) and "within 1 / 3 / 8 px |" in table(res)
 
 
 REFERENCE_REPO = Path(os.environ.get("ONEPOSE_REFERENCE_REPO", "/tmp/opp"))
