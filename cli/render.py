@@ -52,6 +52,9 @@ class RenderArgs:
     """instead of the captures, write this many re-renders of each object's reference sequence (same camera
     path and frames, other background, lighting and occluders: `<name>-1-relit<k>`), the 2D-3D matcher's
     lighting variants (`onepose train matcher --task.relit`); same preset and seed as the captures"""
+    move: float = 0.0
+    """with --relight: also move each frame's camera about the object's vertical axis by a random 1/2 to 1 times
+    this many degrees either way (sequences `<name>-1-moved<k>`, viewpoints between the reference views)"""
 
 
 def parse_args(argv: list[str]) -> RenderArgs:
@@ -112,6 +115,10 @@ def run(argv: list[str]) -> int:
         raise UsageError(f"--jobs must be >= 1, got {args.jobs}")
     if args.relight < 0:
         raise UsageError(f"--relight must be >= 0, got {args.relight}")
+    if not 0 <= args.move <= 90:
+        raise UsageError(f"--move must be in [0, 90] degrees, got {args.move}")
+    if args.move and not args.relight:
+        raise UsageError("--move moves the cameras of re-renders: give --relight K too")
     from onepose_jax.data.synth import load_bundled, render_set
 
     bundle = load_bundled(args.set)
@@ -125,7 +132,7 @@ def run(argv: list[str]) -> int:
     start = time.perf_counter()
     rows = []
     for obj, summary in render_set(objects, out, seed=seed, config=config, jobs=args.jobs,
-                                     relight=args.relight):
+                                     relight=args.relight, move_deg=args.move):
         summary.update(split=obj.split, textured=obj.spec.textured)
         rows.append(summary)
         seqs = ", ".join(f"{s['sequence']} {s['frames']}f {s['background']}/{s['lighting']}"
@@ -136,7 +143,8 @@ def run(argv: list[str]) -> int:
     total = time.perf_counter() - start
     split = {k: [o.dir_name for o in objects if o.split == k] for k in ("train", "val")}
     manifest = {"set": bundle.name, "seed": seed, "preset": preset, "split": split, "objects": rows,
-                "seconds": round(total, 2), **({"relight": args.relight} if args.relight else {})}
+                "seconds": round(total, 2), **({"relight": args.relight} if args.relight else {}),
+                **({"move_deg": args.move} if args.move else {})}
     tmp = out / "render_summary.json.tmp"
     tmp.write_text(json.dumps(manifest, indent=1))
     tmp.replace(out / "render_summary.json")

@@ -13,7 +13,10 @@ The test sequence differs from the reference one in background, lighting and cam
 
 ``relight_capture`` writes another kind of folder: re-renders of the reference sequence (``<name>-1-relit<k>``),
 the same camera path and frames under other backgrounds, lighting and occluders, so a frame's SfM ground truth
-holds in each re-render (training data for lighting-invariant 2D-3D matching, `train.matcher_task`).
+holds in each re-render (training data for lighting-invariant 2D-3D matching, `train.matcher_task`). With
+``move_deg`` > 0 the re-renders (``<name>-1-moved<k>``) also move each frame's camera about the object's
+vertical axis by a random angle between ``move_deg`` / 2 and ``move_deg`` either way (``move_cameras``): views
+between and beside the reference views, as a test sequence has them.
 """
 
 from __future__ import annotations
@@ -113,6 +116,7 @@ class SequencePlan:
     lighting: str
     occluder: bool
     seed: list[int]
+    move_deg: float = 0.0  # re-renders only: each frame's camera moved about the object's vertical axis
 
 
 def full_intrinsics(config: CaptureConfig) -> np.ndarray:
@@ -188,6 +192,9 @@ def render_sequence(renderer: Renderer, model: RenderObject, plan: SequencePlan,
     poses = handheld_path(rng, n, radius=radius, fov_y=fov_y, config=config.path)
     if scene_seed is not None:
         rng = np.random.default_rng(list(scene_seed))
+    if plan.move_deg > 0:
+        poses = move_cameras(poses, np.random.default_rng(list(plan.seed) + [int(1000 * plan.move_deg)] +
+                                                          list(scene_seed or [])), plan.move_deg)
     far_cam = float(np.linalg.norm(poses[:, :3, 3], axis=1).max())
     scene = background(plan.background, rng, floor_z=floor_z, keep_out=far_cam + 0.05, photos=config.backdrops)
     if plan.occluder:
@@ -227,35 +234,56 @@ def render_sequence(renderer: Renderer, model: RenderObject, plan: SequencePlan,
             "lighting": plan.lighting, "occluder": plan.occluder, "mean_box_width_px": float(np.mean(widths))}
 
 
-def plan_relit(spec: ObjectSpec, seed: int, variants: int) -> list[tuple[SequencePlan, list[int]]]:
+def move_cameras(poses: np.ndarray, rng: np.random.Generator, move_deg: float) -> np.ndarray:
+    """T_cam_obj [n,4,4] with each camera turned about the object frame's z axis (up, through the origin) by
+    an angle drawn uniformly from [move_deg / 2, move_deg], its sign at random: the camera keeps its distance,
+    height and view of the object centre, and sees the object from another side."""
+    if not 0 < move_deg <= 90:
+        raise ValueError(f"move_deg must be in (0, 90], got {move_deg}")
+    n = len(poses)
+    angle = np.radians(rng.uniform(0.5 * move_deg, move_deg, n)) * rng.choice([-1.0, 1.0], n)
+    c, s = np.cos(angle), np.sin(angle)
+    turn = np.tile(np.eye(4), (n, 1, 1))  # R_z(-angle) on the object side: the camera centre turns by +angle
+    turn[:, 0, 0], turn[:, 0, 1], turn[:, 1, 0], turn[:, 1, 1] = c, s, -s, c
+    return poses @ turn
+
+
+def plan_relit(spec: ObjectSpec, seed: int, variants: int, *,
+               move_deg: float = 0.0) -> list[tuple[SequencePlan, list[int]]]:
     """(plan, scene seed) of each of ``variants`` re-renders of the reference sequence of ``plan_sequences``: the
     plan keeps the reference's path seed; background and lighting differ from the reference's (cycling
     through the others from a seeded start), each has an occluder with probability 1/2, and its own scene
-    seed. Deterministic in (spec name, seed)."""
+    seed. With ``move_deg`` > 0 the cameras are moved too (``move_cameras``; sequences ``-moved<k>``, other
+    scene seeds than the ``-relit<k>`` ones). Deterministic in (spec name, seed, move_deg)."""
     if variants < 1:
         raise ValueError(f"variants must be >= 1, got {variants}")
+    if move_deg < 0 or move_deg > 90:
+        raise ValueError(f"move_deg must be in [0, 90], got {move_deg}")
     ref = plan_sequences(spec, seed)[0]
-    rng = np.random.default_rng(ref.seed + [0])
+    rng = np.random.default_rng(ref.seed + [0] if move_deg == 0 else ref.seed + [0, int(1000 * move_deg)])
     bgs = [b for b in BACKGROUNDS if b != ref.background]
     lts = [t for t in LIGHTINGS if t != ref.lighting]
     b0, l0 = int(rng.integers(len(bgs))), int(rng.integers(len(lts)))
-    return [(SequencePlan(f"{ref.name}-relit{k + 1}", bgs[(b0 + k) % len(bgs)], lts[(l0 + k) % len(lts)],
-                          bool(rng.random() < 0.5), ref.seed), ref.seed + [100 + k + 1])
+    kind, base = ("relit", 100) if move_deg == 0 else ("moved", 200)
+    return [(SequencePlan(f"{ref.name}-{kind}{k + 1}", bgs[(b0 + k) % len(bgs)], lts[(l0 + k) % len(lts)],
+                          bool(rng.random() < 0.5), ref.seed, float(move_deg)), ref.seed + [base + k + 1])
             for k in range(variants)]
 
 
 def relight_capture(spec: ObjectSpec, obj_dir: str | Path, *, seed: int, variants: int,
-                    config: CaptureConfig = PRESETS["default"], renderer: Renderer | None = None) -> dict:
+                    config: CaptureConfig = PRESETS["default"], renderer: Renderer | None = None,
+                    move_deg: float = 0.0) -> dict:
     """Write ``variants`` re-renders of the reference sequence of ``render_capture(spec, seed=seed,
     config=config)`` into ``obj_dir`` as sequences ``<name>-1-relit<k>`` (``plan_relit``), with the object's
     box and a render.json; same files as the reference for poses and intrinsics, other images, depth and
-    masks. Returns a summary dict as ``render_capture``'s."""
+    masks. With ``move_deg`` > 0, sequences ``<name>-1-moved<k>`` whose cameras are moved (their own poses,
+    crops and intrinsics; same frame names). Returns a summary dict as ``render_capture``'s."""
     from .onepose import write_box
 
     obj_dir = Path(obj_dir)
     obj_dir.mkdir(parents=True, exist_ok=True)
     model = build_object(spec)
-    plans = plan_relit(spec, seed, variants)
+    plans = plan_relit(spec, seed, variants, move_deg=move_deg)
     own = renderer is None
     renderer = Renderer() if own else renderer
     try:
@@ -347,7 +375,7 @@ def _worker_init(raster_threads: int) -> None:
 
 
 def _render_timed(spec: ObjectSpec, obj_dir: Path, seed: int, config: CaptureConfig,
-                  renderer: Renderer | None = None, relight: int = 0) -> dict:
+                  renderer: Renderer | None = None, relight: int = 0, move_deg: float = 0.0) -> dict:
     global _WORKER_RENDERER
     if renderer is None:
         if _WORKER_RENDERER is None:
@@ -355,7 +383,8 @@ def _render_timed(spec: ObjectSpec, obj_dir: Path, seed: int, config: CaptureCon
         renderer = _WORKER_RENDERER
     t0 = time.perf_counter()
     if relight:
-        summary = relight_capture(spec, obj_dir, seed=seed, variants=relight, config=config, renderer=renderer)
+        summary = relight_capture(spec, obj_dir, seed=seed, variants=relight, config=config, renderer=renderer,
+                                  move_deg=move_deg)
     else:
         summary = render_capture(spec, obj_dir, seed=seed, config=config, renderer=renderer)
     summary["seconds"] = round(time.perf_counter() - t0, 2)
@@ -372,9 +401,10 @@ def for_split(config: CaptureConfig, split: str) -> CaptureConfig:
 
 def render_set(objects: Sequence[BundledObject], out: str | Path, *, seed: int,
                config: CaptureConfig = PRESETS["default"], jobs: int | None = None,
-               relight: int = 0) -> Iterator[tuple[BundledObject, dict]]:
+               relight: int = 0, move_deg: float = 0.0) -> Iterator[tuple[BundledObject, dict]]:
     """Render objects into ``out/<dir_name>`` with ``jobs`` processes (None = ``auto_jobs``); with ``relight``
-    > 0, ``relight`` re-renders of each one's reference sequence instead (``relight_capture``).
+    > 0, ``relight`` re-renders of each one's reference sequence instead (``relight_capture``; ``move_deg``
+    > 0 moves their cameras).
 
     Yields (object, summary dict with 'seconds') in the order of ``objects``, each as soon as it and all
     before it are done. Every object's files depend only on its spec, the seed and the config (the scene
@@ -390,7 +420,7 @@ def render_set(objects: Sequence[BundledObject], out: str | Path, *, seed: int,
         with Renderer() as renderer:
             for obj in objects:
                 yield obj, _render_timed(obj.spec, out / obj.dir_name, seed, for_split(config, obj.split), renderer,
-                                         relight)
+                                         relight, move_deg)
         return
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
@@ -399,7 +429,7 @@ def render_set(objects: Sequence[BundledObject], out: str | Path, *, seed: int,
     with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
                              initargs=(threads,)) as pool:
         futures = [pool.submit(_render_timed, obj.spec, out / obj.dir_name, seed, for_split(config, obj.split),
-                               None, relight) for obj in objects]
+                               None, relight, move_deg) for obj in objects]
         try:
             for obj, fut in zip(objects, futures, strict=True):
                 yield obj, fut.result()

@@ -12,6 +12,7 @@ one occlusion rule, `ops.geometry.points_visible`) form its 2D-3D assignment (`o
 from __future__ import annotations
 
 import dataclasses
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,9 +52,12 @@ class MatcherTaskConfig:
     also enter the point normalisation, so a cloud is normalised differently in training and at inference).
     relit: folders of re-rendered reference sequences (`onepose render --relight K`, `data.synth.relight_capture`):
     `<folder>/<capture folder name>/<sequence>-relit<k>` holds sequence `<sequence>`'s frames, same poses, under
-    another background, lighting and occluder. In "sfm" mode each query is then drawn uniformly from its frame
-    and the frame's re-renders; a re-render sees the points of the frame's tracks less those its depth test
-    hides (an occluder). Captures without re-renders keep their own frames only.
+    another background, lighting and occluder; `<sequence>-moved<k>` (`onepose render --relight K --move DEG`)
+    the same under cameras turned about the object's vertical axis. In "sfm" mode each query is then drawn
+    uniformly from its frame and the frame's re-renders; a re-render at the frame's pose sees the points of the
+    frame's tracks less those its depth test hides (an occluder); a moved one, from another viewpoint, sees
+    the points its depth test keeps (`ops.geometry.points_visible`). Captures without re-renders keep their own
+    frames only.
 
     val_captures / val_models: held-out objects (and their saved models, one per capture; default: ground-truth
     models) whose test sequence validates: `val_frames` frames each, 2D-3D match precision at `val_px` under the
@@ -240,8 +244,9 @@ class MatcherSamples:
         alts = self.relit[o].get(s, [])
         pick = int(rng.integers(len(alts) + 1)) if alts else 0  # no draw without re-renders: same samples
         q = views.view(s, i, cfg.size) if pick == 0 else alts[pick - 1][0].view(alts[pick - 1][1], i, cfg.size)
+        moved = pick > 0 and alts[pick - 1][2]
         observed = np.zeros(model.num_points, bool)
-        if seen is None:
+        if seen is None or moved:  # the frame's tracks belong to another viewpoint than a moved re-render's
             observed = points_visible(model.points, q["T_cam_obj"], q["K"], q["depth"], rel_thr=cfg.visibility_rel)[1]
         else:
             observed[seen] = True
@@ -271,9 +276,11 @@ class MatcherSamples:
 
 
 def _relit_sequences(name: str, views, folders: Sequence[str]) -> dict[int, list]:
-    """{sequence index of `views`: [(RenderedViews, sequence index) of each re-render of it]} found in
+    """{sequence index of `views`: [(RenderedViews, sequence index, moved) of each re-render of it]} found in
     `folders` under the capture folder `name` (see `MatcherTaskConfig.relit`); a re-render must hold the same
-    frames with the same poses and crop intrinsics, or ValueError names it."""
+    frames with the same poses and crop intrinsics (`-relit<k>`), or the same frames with each camera turned
+    about the object's z axis only (`-moved<k>`: same translation, R_ref^T R a rotation about z), or
+    ValueError names it."""
     from onepose_jax.data.onepose import read_object
     from onepose_jax.data.views import RenderedViews
 
@@ -285,16 +292,31 @@ def _relit_sequences(name: str, views, folders: Sequence[str]) -> dict[int, list
             continue
         relit = RenderedViews(read_object(obj).sequence_dirs)
         for j, seq in enumerate(relit.sequences):
-            base = seq.path.name.rsplit("-relit", 1)[0]
-            if base == seq.path.name or base not in by_name:
-                raise ValueError(f"{seq.path}: not a re-render (<sequence>-relit<k>) of a sequence of capture {name}")
-            ref = views.sequences[by_name[base]]
-            if (seq.names != ref.names or not np.allclose(seq.T_cam_obj, ref.T_cam_obj, rtol=0, atol=1e-9)
-                    or not np.allclose(seq.K_crop, ref.K_crop, rtol=0, atol=1e-9)):
-                raise ValueError(f"{seq.path}: its frames, poses or crop intrinsics differ from {ref.path}'s: "
-                                 "a re-render of another capture or seed?")
-            out.setdefault(by_name[base], []).append((relit, j))
+            match = re.fullmatch(r"(.+)-(relit|moved)\d+", seq.path.name)
+            if match is None or match[1] not in by_name:
+                raise ValueError(f"{seq.path}: not a re-render (<sequence>-relit<k> or <sequence>-moved<k>) of a "
+                                 f"sequence of capture {name}")
+            ref = views.sequences[by_name[match[1]]]
+            moved = match[2] == "moved"
+            same = seq.names == ref.names and (_turned_about_z(ref.T_cam_obj, seq.T_cam_obj) if moved else (
+                np.allclose(seq.T_cam_obj, ref.T_cam_obj, rtol=0, atol=1e-9)
+                and np.allclose(seq.K_crop, ref.K_crop, rtol=0, atol=1e-9)))
+            if not same:
+                what = "frames or poses (not turned about the object's z axis)" if moved else \
+                    "frames, poses or crop intrinsics"
+                raise ValueError(f"{seq.path}: its {what} differ from {ref.path}'s: a re-render of another "
+                                 "capture or seed?")
+            out.setdefault(by_name[match[1]], []).append((relit, j, moved))
     return out
+
+
+def _turned_about_z(T_ref: np.ndarray, T: np.ndarray) -> bool:
+    """Whether each T_cam_obj of T is its T_ref turned about the object's z axis: T = T_ref @ [R_z 0; 0 1]."""
+    if T.shape != T_ref.shape or not np.allclose(T[:, :3, 3], T_ref[:, :3, 3], rtol=0, atol=1e-9):
+        return False
+    rel = np.swapaxes(T_ref[:, :3, :3], 1, 2) @ T[:, :3, :3]
+    return bool(np.allclose(rel[:, 2], [0, 0, 1], rtol=0, atol=1e-9)
+                and np.allclose(rel[:, :, 2], [0, 0, 1], rtol=0, atol=1e-9))
 
 
 def _point_rows(observed: np.ndarray, size: int, rng: np.random.Generator) -> np.ndarray:

@@ -189,6 +189,10 @@ def test_cli_relight_writes_re_renders_of_the_reference_sequence(tmp_path, capsy
     assert json.loads((out / "render_summary.json").read_text())["relight"] == 2
     assert render_cli(["--out", str(out), "--relight", "-1"]) == 2
     assert "--relight must be >= 0" in capsys.readouterr().err
+    assert render_cli(["--out", str(out), "--move", "10"]) == 2
+    assert "give --relight K too" in capsys.readouterr().err
+    assert render_cli(["--out", str(out), "--relight", "1", "--move", "120"]) == 2
+    assert "--move must be in [0, 90]" in capsys.readouterr().err
 
 
 def test_backgrounds_and_occluders_draw_their_photographs_from_the_given_pool():
@@ -374,3 +378,78 @@ def test_relit_sequences_share_the_reference_path_under_other_scenes(tmp_path, r
     assert [dict(asdict(p), scene_seed=s) for p, s in plan_relit(SPEC, 5, 3)[:2]] == meta["sequences"]
     with pytest.raises(ValueError, match="variants must be >= 1"):
         plan_relit(SPEC, 5, 0)
+
+
+def test_move_cameras_turns_each_camera_about_the_object_axis():
+    """`move_cameras`: every camera keeps its distance, height and image of the object centre, and its centre
+    turns about z by 1/2 to 1 times the angle, both ways over a sequence. Catches a turn about another axis
+    or point, and a rotation applied on the camera side (the object would leave the view centre)."""
+    from onepose_jax.data.synth import move_cameras
+
+    rng = np.random.default_rng(0)
+    poses = np.tile(np.eye(4), (40, 1, 1))
+    for T in poses:  # cameras looking at the origin from random directions above the floor
+        c = rng.normal(size=3)
+        c[2] = abs(c[2])
+        c *= 0.5 / np.linalg.norm(c)
+        z = -c / np.linalg.norm(c)
+        x = np.cross(z, [0, 0, 1.0])
+        x /= np.linalg.norm(x)
+        R = np.stack([x, np.cross(z, x), z])
+        T[:3, :3], T[:3, 3] = R, -R @ c
+    moved = move_cameras(poses, np.random.default_rng(1), 20.0)
+    centre = lambda T: -np.swapaxes(T[:, :3, :3], 1, 2) @ T[:, :3, 3:]  # noqa: E731
+    c0, c1 = centre(poses)[..., 0], centre(moved)[..., 0]
+    np.testing.assert_allclose(np.linalg.norm(c1, axis=1), np.linalg.norm(c0, axis=1), atol=1e-12)
+    np.testing.assert_allclose(c1[:, 2], c0[:, 2], atol=1e-12)
+    np.testing.assert_allclose(moved[:, :3, 3], poses[:, :3, 3], atol=1e-12)  # the origin stays where it was seen
+    turn = np.degrees(np.arctan2(c0[:, 0] * c1[:, 1] - c0[:, 1] * c1[:, 0], (c0[:, :2] * c1[:, :2]).sum(1)))
+    assert (np.abs(turn) >= 10 - 1e-9).all() and (np.abs(turn) <= 20 + 1e-9).all()
+    assert (turn > 0).any() and (turn < 0).any()
+    with pytest.raises(ValueError, match="move_deg must be in"):
+        move_cameras(poses, rng, 0.0)
+
+
+def test_moved_re_renders_show_the_object_under_their_own_poses(tmp_path, renderer, capture):
+    """`relight_capture(..., move_deg=20)`: sequences `<ref>-moved<k>` with the reference's frame names and
+    each camera turned about the object's z axis by 10-20 degrees; the rendered depth is the object's under the
+    written pose (ray cast through the mesh), not under the reference's. Catches a pose written that is not the
+    one rendered, and moved re-renders that reuse the relit ones' names or scenes."""
+    from onepose_jax.data.synth import plan_relit, relight_capture
+
+    out = tmp_path / "moved" / capture.name
+    summary = relight_capture(SPEC, out, seed=5, variants=2, config=TINY, renderer=renderer, move_deg=20.0)
+    assert [s["sequence"] for s in summary["sequences"]] == ["duck-1-moved1", "duck-1-moved2"]
+    meta = json.loads((out / "render.json").read_text())
+    assert [s["move_deg"] for s in meta["sequences"]] == [20.0, 20.0]
+    assert {s["scene_seed"][-1] for s in meta["sequences"]}.isdisjoint(
+        s for _, seed in plan_relit(SPEC, 5, 2) for s in seed[-1:])
+    model = build_object(SPEC)
+    tris = np.concatenate([(m.vertices @ T[:3, :3].T + T[:3, 3])[m.faces] for m, _, T in model.parts])
+    ref = op.read_sequence(capture / "duck-1")
+    checked = 0
+    for name in ("duck-1-moved1", "duck-1-moved2"):
+        seq = op.read_sequence(out / name, extras=("depth", "mask"))
+        assert [p.name for p in seq.image_paths] == [p.name for p in ref.image_paths]
+        rel = np.swapaxes(ref.T_cam_obj[:, :3, :3], 1, 2) @ seq.T_cam_obj[:, :3, :3]
+        np.testing.assert_allclose(rel[:, 2, 2], 1.0, atol=1e-12)  # a turn about z only
+        angle = np.degrees(np.abs(np.arctan2(rel[:, 1, 0], rel[:, 0, 0])))
+        assert (angle >= 10 - 1e-9).all() and (angle <= 20 + 1e-9).all()
+        for k in range(len(seq)):
+            depth = op.read_extra(seq.extra_paths["depth"][k]).astype(np.float64) / DEPTH_SCALE
+            mask = op.read_extra(seq.extra_paths["mask"][k]) > 0
+            inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+            # away from the silhouette and from the duck's own depth edges (head before body), where a pixel's
+            # depth sample may come from either side
+            d32, ones = depth.astype(np.float32), np.ones((3, 3), np.uint8)
+            inner &= cv2.dilate(d32, ones) - cv2.erode(d32, ones) < 0.005
+            ys, xs = np.nonzero(inner)
+            px = np.stack([xs, ys], 1).astype(float)
+            hit = raycast_depth(seq.K_full[k], seq.T_cam_obj[k], tris, px)
+            np.testing.assert_allclose(depth[ys, xs], hit, rtol=0, atol=PNG_DEPTH_TOL_M)
+            wrong = raycast_depth(seq.K_full[k], ref.T_cam_obj[k], tris, px)
+            assert np.mean(np.abs(wrong - depth[ys, xs]) > 10 * PNG_DEPTH_TOL_M) > 0.2  # the check can tell
+            checked += len(px)
+    assert checked > 100
+    with pytest.raises(ValueError, match="move_deg must be in"):
+        plan_relit(SPEC, 5, 1, move_deg=95.0)

@@ -298,6 +298,49 @@ def test_relit_queries_are_the_frame_or_a_re_render_seeing_the_frame_tracks(capt
         MatcherSamples([capture], None, dataclasses.replace(cfg, relit=(str(tmp_path / "seed4"),)))
 
 
+def test_moved_re_renders_are_queries_seeing_what_their_depth_test_keeps(capture, saved_model, tmp_path):
+    """--task.relit with moved re-renders (`-moved<k>`, other viewpoints): a query drawn from one carries its
+    own pose and crop intrinsics and sees the model points its own depth test keeps, not the frame's tracks.
+    Catches the frame's pose or tracks used for a view from elsewhere, and a re-render that is not a turn of
+    the reference cameras accepted as one."""
+    from onepose_jax.data.onepose import read_object
+    from onepose_jax.data.synth import relight_capture
+    from onepose_jax.data.views import RenderedViews
+    from onepose_jax.ops.geometry import points_visible
+    from onepose_jax.sfm.object_model import ObjectModel
+
+    spec, render_cfg = _capture_spec_config()
+    relight_capture(spec, tmp_path / "moved" / capture.name, seed=3, variants=1, config=render_cfg, move_deg=20.0)
+    model = ObjectModel.load(saved_model)
+    cfg = dataclasses.replace(TASK, models=(str(saved_model),), warp=False, max_points=model.num_points,
+                              relit=(str(tmp_path / "moved"),))
+    src = MatcherSamples([capture], None, cfg)
+    k, i = 1, 2  # the second reference image is frame 2
+    frame = RenderedViews(read_object(capture).sequence_dirs).view(0, i, S)
+    moved = RenderedViews(read_object(tmp_path / "moved" / capture.name).sequence_dirs).view(0, i, S)
+    assert np.abs(moved["T_cam_obj"] - frame["T_cam_obj"]).max() > 1e-2
+    tracks = np.zeros(model.num_points, bool)
+    tracks[model.observed_in(k)] = True
+    drawn = set()
+    for seed in range(12):
+        b = src.load(np.array([k]), np.array([[seed, 0, 0]]))
+        q = moved if np.array_equal(b["image"][0], moved["image"].astype(np.float32)) else frame
+        assert q is moved or np.array_equal(b["image"][0], frame["image"].astype(np.float32))
+        drawn.add(id(q))
+        np.testing.assert_array_equal(b["T_cam_obj"][0], q["T_cam_obj"].astype(np.float32))
+        np.testing.assert_array_equal(b["K"][0], q["K"].astype(np.float32))
+        expected = tracks if q is frame else \
+            points_visible(model.points, q["T_cam_obj"], q["K"], q["depth"], rel_thr=cfg.visibility_rel)[1]
+        np.testing.assert_array_equal(b["observed"][0], expected)
+        if q is moved:
+            assert expected.any() and (expected != tracks).any()
+    assert drawn == {id(frame), id(moved)}
+    # a "moved" folder whose cameras are not turns of the reference's (another seed's path) is refused
+    relight_capture(spec, tmp_path / "seed4" / capture.name, seed=4, variants=1, config=render_cfg, move_deg=20.0)
+    with pytest.raises(ValueError, match="not turned about the object's z axis"):
+        MatcherSamples([capture], None, dataclasses.replace(cfg, relit=(str(tmp_path / "seed4"),)))
+
+
 def test_warped_samples_and_random_padding(capture, saved_model):
     cfg = dataclasses.replace(TASK, models=(str(saved_model),), max_points=512, pad="random", warp=True)
     src = MatcherSamples([capture], None, cfg)
