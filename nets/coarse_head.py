@@ -51,10 +51,13 @@ def _threshold_and_slots(cfg: CoarseMatchingConfig, thr, rows: int, cols: int):
 
 
 #: From this many confidence entries per pair (L x S) on, `select_matches_from_features` computes the matches
-#: block by block instead of through the matrix. Measured on the SfM's pair program (shipped tiny LoFTR, batch 4,
-#: 2-core Zen 3): 256 px (1024 x 1024) 34.5 against 32.7 ms per pair, 384 px (2304^2) 112 against 133, 512 px
-#: (4096^2) 198 against 301 (docs/benchmarks.md, "SfM stages").
-BLOCKED_MIN_ENTRIES = 1 << 22
+#: block by block instead of through the matrix. Measured on the SfM's pair program (shipped tiny LoFTR, batch 4;
+#: blocked against matrix, docs/benchmarks.md, "SfM stages"): 2-core Zen 3, 256 px (1024 x 1024) 34.5 against
+#: 32.7 ms per pair, 384 px (2304^2) 112 against 133, 512 px (4096^2) 198 against 301; 2-core Zen 5, 256 px, the
+#: whole coarse stage of 240 pairs 3.35-3.61 s against 4.17-4.47 s. So 256 px pairs (2^20 entries) take the
+#: blocked path: 20 % faster on a Zen 5, 5 % slower on a Zen 3. Smaller ones keep the matrix (the 2D-3D matcher
+#: at 256 px with a cloud of up to 768 points, whose point bucket stays below 1024).
+BLOCKED_MIN_ENTRIES = 1 << 20
 
 
 def select_matches_from_features(

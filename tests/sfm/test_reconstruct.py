@@ -255,7 +255,7 @@ def test_evaluate_sfm_scores_ours_and_sift_against_the_mesh(small_capture, recon
 def test_cached_backbone_coarse_matching_equals_matching_pair_by_pair(small_capture, blocked, monkeypatch):
     """Each image's backbone and coarse tokens (PE, leading self layer) once, pairs batched: the same matches
     as LoFTR's own coarse mode pair by pair; `blocked`: with the matches computed without the confidence
-    matrix (`ops.matching.dual_softmax_matches`, which the SfM uses from 2^22 entries per pair on, 512 px)."""
+    matrix (`ops.matching.dual_softmax_matches`, which the SfM uses from 2^20 entries per pair on, 256 px)."""
     import jax.numpy as jnp
     from onepose_jax.nets import coarse_head
     from onepose_jax.nets.pretrained import load_loftr
