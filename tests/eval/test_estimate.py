@@ -107,7 +107,9 @@ def test_batched_frames_match_as_each_frame_alone(capture, model_dir):
     the matches it gets alone (to float round-off in the pixels), and the poses that follow are the same where
     PnP reached the same consensus. The pixels agree to 1e-3 px, so a match within that of the 3.3 px inlier
     threshold may flip, and with 10 or 11 inliers one point moves a pose by degrees: poses are compared where
-    the inlier counts are equal (a frame given another frame's matches fails the exact match-count check)."""
+    the consensus is the same: equal inlier counts and equal RMS inlier errors under PnP's pose (two consensus
+    sets of one size from other hypotheses have other errors; a frame given another frame's matches fails the
+    exact match-count check)."""
     from onepose_jax.eval.estimate import query_views
     from onepose_jax.eval.match_2d3d import matcher_2d3d
     from onepose_jax.nets.pretrained import load_matcher
@@ -131,7 +133,10 @@ def test_batched_frames_match_as_each_frame_alone(capture, model_dir):
     compared = 0
     for a, b in zip(one, many, strict=True):
         assert (a["frame"], a["status"], a["matches"]) == (b["frame"], b["status"], b["matches"])
-        if a["T_cam_obj"] is not None and a["inliers"] == b["inliers"]:
+        err_a, err_b = (r.get("error_px", {}).get("pnp") for r in (a, b))
+        same = a["inliers"] == b["inliers"] and err_a is not None and err_b is not None and \
+            abs(err_a - err_b) <= 1e-3 * max(1.0, err_a)
+        if a["T_cam_obj"] is not None and same:
             np.testing.assert_allclose(a["T_cam_obj"], b["T_cam_obj"], atol=1e-3)
             compared += 1
     assert compared > 0  # the pose comparison ran on at least one frame
