@@ -12,7 +12,6 @@ object-centric crops of `color/` (the reference's GT-box crops, SPEC 4) resized 
 
 from __future__ import annotations
 
-import functools
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -109,16 +108,9 @@ def heldout_queries(capture_dir: str | Path, n: int, size: int, sequence: int = 
     return out
 
 
-@functools.cache
-def _matcher_forward():
-    """The jitted matcher forward, built once (shared by every model of one structure and input shape)."""
-    from flax import nnx
-
-    def forward(m, image, kp, dc, df, valid, thr):
-        out = m(image, kp, dc, df, valid, thr=thr, conf_matrix=False)  # inference: no matrix out
-        return out.mkpts_3d, out.mkpts_query_f, out.valid
-
-    return nnx.jit(forward, static_argnames="thr")
+def _matcher_forward(m, image, kp, dc, df, valid, thr):
+    out = m(image, kp, dc, df, valid, thr=thr, conf_matrix=False)  # inference: no matrix out
+    return out.mkpts_3d, out.mkpts_query_f, out.valid
 
 
 def batch_bucket(n: int, max_batch: int) -> int:
@@ -144,11 +136,14 @@ class NetMatcher2D3D:
 
     def __init__(self, matcher, model, thr: float | None = None, size: int | None = None, max_batch: int = 4):
         import jax.numpy as jnp
+        from onepose_jax.nets.jitted import bind
         from onepose_jax.nets.points import pad_points
 
         if max_batch < 1:
             raise ValueError(f"max_batch must be >= 1, got {max_batch}")
         self.matcher, self.thr, self.max_batch = matcher, thr, int(max_batch)
+        # jitted once per structure and input shape, shared by every model; the module graph walked once here
+        self._forward = bind(_matcher_forward, matcher, ("thr",))
         self._points = [jnp.asarray(x)[None] for x in pad_points(model.points, model.desc_coarse,
                                                                    model.desc_fine, size)]
 
@@ -158,7 +153,7 @@ class NetMatcher2D3D:
         b = images.shape[0]
         args = [jnp.broadcast_to(x, (b,) + x.shape[1:]) for x in self._points]
         x = jnp.asarray(images, jnp.float32)[..., None]
-        pts, pix, valid = (np.asarray(a) for a in _matcher_forward()(self.matcher, x, *args, thr=self.thr))
+        pts, pix, valid = (np.asarray(a) for a in self._forward(x, *args, thr=self.thr))
         return [(pts[i][valid[i]], pix[i][valid[i]]) for i in range(b)]
 
     @staticmethod

@@ -18,7 +18,6 @@ folded to [0, 90]), inf for fewer than 5 matches or no E; AUC at 5/10/20 degrees
 
 from __future__ import annotations
 
-import functools
 import json
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -189,26 +188,21 @@ def sift_matcher(ratio: float = 0.8, max_features: int = 0) -> Matcher:
     return match
 
 
-@functools.cache
-def _loftr_forward():
-    """The jitted LoFTR forward, built once: its compiled programs are shared by every model of the same
-    structure, image size and threshold (validation during training does not recompile at each call)."""
-    from flax import nnx
-
-    def forward(m, a, b, thr):
-        out = m(a, b, thr=thr)
-        return out.mkpts0_f, out.mkpts1_f, out.mconf, out.valid
-
-    return nnx.jit(forward, static_argnames="thr")
+def _loftr_forward(m, a, b, thr):
+    out = m(a, b, thr=thr)
+    return out.mkpts0_f, out.mkpts1_f, out.mconf, out.valid
 
 
 def loftr_matcher(model, thr: float | None = None) -> Matcher:
     """A `nets.loftr.LoFTR` model (eval mode) as a Matcher: one pair per call, fine matches `mkpts0_f` /
     `mkpts1_f` of the valid rows, conf = mconf; thr: coarse match threshold (None = the model config's);
-    image sides must be multiples of 8."""
+    image sides must be multiples of 8. The jitted forward's programs are shared by every model of the same
+    structure, image size and threshold (validation during training does not recompile at each call); the
+    matcher holds the model's weights as they are now."""
     import jax.numpy as jnp
+    from onepose_jax.nets.jitted import bind
 
-    forward = _loftr_forward()
+    forward = bind(_loftr_forward, model, ("thr",))
 
     def match(image0: np.ndarray, image1: np.ndarray):
         for im in (image0, image1):
@@ -216,7 +210,7 @@ def loftr_matcher(model, thr: float | None = None) -> Matcher:
                 raise ValueError(f"LoFTR needs grayscale images with sides multiple of 8, got {im.shape}")
         a = jnp.asarray(image0, jnp.float32)[None, :, :, None]
         b = jnp.asarray(image1, jnp.float32)[None, :, :, None]
-        k0, k1, conf, valid = (np.asarray(x)[0] for x in forward(model, a, b, thr=thr))
+        k0, k1, conf, valid = (np.asarray(x)[0] for x in forward(a, b, thr=thr))
         return k0[valid], k1[valid], conf[valid]
 
     return match

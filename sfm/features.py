@@ -11,16 +11,12 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 from jaxtyping import Float, Int
+from onepose_jax.nets.jitted import bind
 from onepose_jax.ops.sampling import sample_bilinear, sample_nearest
 
 
-@functools.cache
-def _jitted_backbone():
-    @nnx.jit
-    def run(model, images):
-        return model.backbone(images, True)
-
-    return run
+def _backbone(model, images):
+    return model.backbone(images, True)
 
 
 def backbone_maps(loftr: nnx.Module, images: Float[np.ndarray, "R H W"], chunk: int | None = None
@@ -31,7 +27,8 @@ def backbone_maps(loftr: nnx.Module, images: Float[np.ndarray, "R H W"], chunk: 
     loftr.eval()
     images = np.asarray(images, np.float32)
     chunk = max(len(images), 1) if chunk is None else chunk
-    parts = [_jitted_backbone()(loftr, jnp.asarray(images[s:s + chunk])[..., None]) for s in range(0, len(images), chunk)]
+    run = bind(_backbone, loftr)
+    parts = [run(jnp.asarray(images[s:s + chunk])[..., None]) for s in range(0, len(images), chunk)]
     return (np.concatenate([np.asarray(c) for c, _ in parts]), np.concatenate([np.asarray(f) for _, f in parts]))
 
 

@@ -191,23 +191,14 @@ def _bar(total: int, desc: str, enabled: bool):
     return tqdm(total=total, desc=desc, disable=not enabled, leave=False)
 
 
-@functools.cache
-def _jitted_coarse():
-    """The two programs of `coarse_match_pairs`, built once per process (a jit made per call would trace and
-    compile again on every call: every object of an evaluation, every repeat of a benchmark)."""
-    from flax import nnx
+def _coarse_tokens(model, coarse):
+    return model.coarse_tokens(coarse)
 
-    @nnx.jit
-    def tokens(model, coarse):
-        return model.coarse_tokens(coarse)
 
-    @functools.partial(nnx.jit, static_argnames=("shapes",))
-    def match(model, t0, t1, thr, shapes):
-        # without the [B, L0, L1] confidence matrix (ops.matching.dual_softmax_matches); reads the maps' shapes
-        m = model.coarse_matches_from_tokens(t0, t1, shapes, thr=thr)
-        return m.mkpts0_c, m.mkpts1_c, m.mconf, m.valid
-
-    return tokens, match
+def _coarse_match(model, t0, t1, thr, shapes):
+    # without the [B, L0, L1] confidence matrix (ops.matching.dual_softmax_matches); reads the maps' shapes
+    m = model.coarse_matches_from_tokens(t0, t1, shapes, thr=thr)
+    return m.mkpts0_c, m.mkpts1_c, m.mconf, m.valid
 
 
 def coarse_match_pairs(loftr, maps: tuple[np.ndarray, np.ndarray], pairs: np.ndarray, thr: float | None,
@@ -223,6 +214,7 @@ def coarse_match_pairs(loftr, maps: tuple[np.ndarray, np.ndarray], pairs: np.nda
     """
     import jax
     import jax.numpy as jnp
+    from onepose_jax.nets.jitted import bind
     from onepose_jax.nets.loftr import BackboneFeatures
 
     coarse_all, fine_all = maps
@@ -230,8 +222,8 @@ def coarse_match_pairs(loftr, maps: tuple[np.ndarray, np.ndarray], pairs: np.nda
     shapes = BackboneFeatures(*(jax.ShapeDtypeStruct((batch,) + m.shape[1:], m.dtype)
                                 for m in (coarse_all, coarse_all, fine_all, fine_all)))
 
-    tokens, match = _jitted_coarse()
     loftr.eval()
+    tokens, match = bind(_coarse_tokens, loftr), bind(_coarse_match, loftr, ("shapes",))
     thr_ = jnp.float32(loftr.config.match_coarse.thr if thr is None else thr)
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
     if not len(pairs):
@@ -242,18 +234,25 @@ def coarse_match_pairs(loftr, maps: tuple[np.ndarray, np.ndarray], pairs: np.nda
     pos = np.zeros(len(coarse_all), np.int64)
     pos[used] = np.arange(len(used))
     ids = used[np.minimum(np.arange(-(-len(used) // batch) * batch), len(used) - 1)]
-    tok = jnp.concatenate([tokens(loftr, jnp.asarray(coarse_all[ids[s:s + batch]])) for s in range(0, len(ids), batch)])
+    tok = jnp.concatenate([tokens(jnp.asarray(coarse_all[ids[s:s + batch]])) for s in range(0, len(ids), batch)])
+
+    def launch(start):  # returns at once (asynchronous dispatch): the next batch is queued while one is read
+        chunk = pairs[start:start + batch]
+        padded = np.concatenate([chunk, np.repeat(chunk[-1:], batch - len(chunk), 0)])
+        return len(chunk), match(tok[pos[padded[:, 0]]], tok[pos[padded[:, 1]]], thr_, shapes=shapes)
+
     out = []
     with _bar(len(pairs), "coarse matching", progress) as bar:
+        queued = launch(0)
         for start in range(0, len(pairs), batch):
-            chunk = pairs[start:start + batch]
-            padded = np.concatenate([chunk, np.repeat(chunk[-1:], batch - len(chunk), 0)])
-            k0, k1, conf, valid = (np.asarray(a) for a in match(
-                loftr, tok[pos[padded[:, 0]]], tok[pos[padded[:, 1]]], thr_, shapes))
-            for b in range(len(chunk)):
+            n, result = queued
+            if start + batch < len(pairs):
+                queued = launch(start + batch)
+            k0, k1, conf, valid = (np.asarray(a) for a in result)
+            for b in range(n):
                 v = valid[b]
                 out.append(np.c_[k0[b][v], k1[b][v], conf[b][v]].astype(np.float64))
-            bar.update(len(chunk))
+            bar.update(n)
     return out
 
 

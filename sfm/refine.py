@@ -7,7 +7,6 @@ returns them.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 
 import numpy as np
@@ -62,15 +61,8 @@ def greedy_reference_nodes(num_keypoints: list[int], obs_point: np.ndarray, obs_
     return ref
 
 
-@functools.cache
-def _jitted_refine():
-    from flax import nnx
-
-    @functools.partial(nnx.jit, static_argnames=("grid_hw",))
-    def run(model, fine, grid_hw, i0, k0, i1, k1):
-        return model.refine_stacked(fine, grid_hw, i0, k0, i1, k1)
-
-    return run
+def _refine_stacked(model, fine, i0, k0, i1, k1, grid_hw):
+    return model.refine_stacked(fine, grid_hw, i0, k0, i1, k1)
 
 
 def track_groups(keypoints: list[np.ndarray], obs_point, obs_image, obs_kp, ref_row: np.ndarray
@@ -109,8 +101,10 @@ def fine_match_tracks(loftr, maps: tuple[np.ndarray, np.ndarray], keypoints: lis
         return target
     obs_image = np.asarray(obs_image, np.int64)
     ref_of_row = ref_of_row[rows]
-    run = _jitted_refine()
+    from onepose_jax.nets.jitted import bind
+
     loftr.eval()
+    run = bind(_refine_stacked, loftr, ("grid_hw",))
     coarse, fine = maps
     grid_hw = tuple(int(n) for n in coarse.shape[1:3])
     fine_dev = jnp.asarray(fine)
@@ -123,7 +117,7 @@ def fine_match_tracks(loftr, maps: tuple[np.ndarray, np.ndarray], keypoints: lis
         k0, k1 = np.zeros((m, 2), np.float32), np.zeros((m, 2), np.float32)
         i0[:n], k0[:n] = obs_image[ref_of_row[chunk]], xy[ref_of_row[chunk]]
         i1[:n], k1[:n] = obs_image[rows[chunk]], xy[rows[chunk]]
-        out = run(loftr, fine_dev, grid_hw, jnp.asarray(i0), jnp.asarray(k0), jnp.asarray(i1), jnp.asarray(k1))
+        out = run(fine_dev, jnp.asarray(i0), jnp.asarray(k0), jnp.asarray(i1), jnp.asarray(k1), grid_hw=grid_hw)
         target[rows[chunk]] = np.asarray(out[:n], np.float64)
         if progress is not None:
             progress(n)

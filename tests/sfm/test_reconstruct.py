@@ -2,6 +2,7 @@
 files the docs promise, stages skipped on rerun (a killed run resumes), and bad captures named in one line."""
 
 import dataclasses
+import functools
 import json
 import os
 import shutil
@@ -257,16 +258,15 @@ def test_cached_backbone_coarse_matching_equals_matching_pair_by_pair(small_capt
     as LoFTR's own coarse mode pair by pair; `blocked`: with the matches computed without the confidence
     matrix (`ops.matching.dual_softmax_matches`, which the SfM uses from 2^20 entries per pair on, 256 px)."""
     import jax.numpy as jnp
-    from onepose_jax.nets import coarse_head
+    from onepose_jax.nets import coarse_head, jitted
     from onepose_jax.nets.pretrained import load_loftr
-    from onepose_jax.sfm import reconstruct
     from onepose_jax.sfm.features import backbone_maps
     from onepose_jax.sfm.reconstruct import ReconstructConfig, coarse_match_pairs, read_capture
 
     if blocked:
         monkeypatch.setattr(coarse_head, "BLOCKED_MIN_ENTRIES", 0)
     # programs traced under this size rule, not the process-wide ones built under the default
-    monkeypatch.setattr(reconstruct, "_jitted_coarse", reconstruct._jitted_coarse.__wrapped__)
+    monkeypatch.setattr(jitted, "_pure", functools.cache(jitted._pure.__wrapped__))
     cap = read_capture(small_capture, ReconstructConfig(down_ratio=1))
     loftr, _ = load_loftr()
     pairs = np.array([[0, 1], [1, 0], [2, 4], [5, 6], [7, 3]])
