@@ -197,8 +197,8 @@ def loftr_matcher(model, thr: float | None = None) -> Matcher:
     """A `nets.loftr.LoFTR` model (eval mode) as a Matcher: one pair per call, fine matches `mkpts0_f` /
     `mkpts1_f` of the valid rows, conf = mconf; thr: coarse match threshold (None = the model config's);
     image sides must be multiples of 8. The jitted forward's programs are shared by every model of the same
-    structure, image size and threshold (validation during training does not recompile at each call); the
-    matcher holds the model's weights as they are now."""
+    structure, image size and threshold (validation during training does not recompile at each call). Each call
+    reads the model's weights as they are then; its mode is the one at creation (`nets.jitted.bind`)."""
     import jax.numpy as jnp
     from onepose_jax.nets.jitted import bind
 

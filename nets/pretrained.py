@@ -17,7 +17,7 @@ WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 #: name -> sha256 of the shipped model folder
 SHIPPED: dict[str, str] = {
     "loftr_sfm_tiny": "8dd353c6aea919edbbeb4996974d3a247b4118fd9d0e0e1207380e1b23a36ab8",  # 3100 + 3600 updates, see README
-    "matcher_tiny": "28ec0e2c8eb4b0de4664af2deb38ba5dad79c5a88705f0df980181c3272a8de9",  # 600 + 1300 + 2000 + 1500 updates, see README
+    "matcher_tiny": "023f43895652ba74b3e6577e533f279787542438c204d39df2ca9a16341e4a88",  # 600 + 1300 + 2000 + 1500 + 2500 updates, see README
 }
 
 
