@@ -92,6 +92,7 @@ def fine_match_tracks(loftr, maps: tuple[np.ndarray, np.ndarray], keypoints: lis
     the compiled programs. `progress(k)` is told each chunk's k observations.
     """
     import jax.numpy as jnp
+    from onepose_jax.nets.jitted import bind
 
     xy, _ = track_groups(keypoints, obs_point, obs_image, obs_kp, ref_row)
     target = xy.copy()
@@ -101,8 +102,6 @@ def fine_match_tracks(loftr, maps: tuple[np.ndarray, np.ndarray], keypoints: lis
         return target
     obs_image = np.asarray(obs_image, np.int64)
     ref_of_row = ref_of_row[rows]
-    from onepose_jax.nets.jitted import bind
-
     loftr.eval()
     run = bind(_refine_stacked, loftr, ("grid_hw",))
     coarse, fine = maps
