@@ -4,14 +4,18 @@
     python -m tests.compile_report            # summarise the JSON lines written by the run above
 
 Each test appends one JSON line to $COMPILE_REPORT (default .pytest_cache/compile_report.jsonl): its wall time,
-worker, and every program it compiled (name, seconds) or read from the persistent compilation cache. The summary
-lists the tests with the most compile time, the programs compiled most often, and how much time went to small
-programs (under 0.5 s: usually one eager operation each, which a jitted call would fold into one compile).
+worker, every program it compiled (name, seconds, input types) and every one it read from the persistent
+compilation cache (a hit's load time is not counted as compiling). The summary lists the tests with the most
+compile time, the programs compiled most often, how much time went to small programs (under 0.5 s: usually one
+eager operation each, which a jitted call would fold into one compile), and the larger programs compiled more
+than once for the same input types (the same network called through another function or static argument: tests
+that share one call would share one compile through the cache).
 It switches on `jax_log_compiles`, which logs every compile through the `jax` logger.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -26,20 +30,26 @@ import pytest
 _DEFAULT = Path(__file__).resolve().parents[1] / ".pytest_cache" / "compile_report.jsonl"
 _FINISHED = re.compile(r"Finished XLA compilation of (\S+) in ([0-9.e+-]+) sec")
 _HIT = re.compile(r"Persistent compilation cache hit for '([^']+)'")
+_STARTED = re.compile(r"Compiling (\S+) with global shapes and types (.*?)\. Argument mapping", re.S)
 SMALL_S = 0.5
 
 
 class _Collector(logging.Handler):
     def __init__(self):
         super().__init__(logging.DEBUG)
-        self.events: list[tuple[str, float, bool]] = []  # (program, seconds, from the persistent cache)
+        self.events: list[tuple[str, float, bool, str]] = []  # (program, seconds, from the cache, input types)
+        self._types = ""  # the input types of the compile in progress
+        self._hit = False  # that compile was answered by the persistent cache
 
     def emit(self, record: logging.LogRecord) -> None:
         message = record.getMessage()
-        if m := _FINISHED.search(message):
-            self.events.append((m.group(1), float(m.group(2)), False))
-        elif m := _HIT.search(message):
-            self.events.append((m.group(1), 0.0, True))
+        if m := _STARTED.search(message):
+            self._types, self._hit = m.group(2), False
+        elif _HIT.search(message):
+            self._hit = True  # logged before the compile's "Finished", whose time is then the time to load it
+        elif m := _FINISHED.search(message):
+            self.events.append((m.group(1), float(m.group(2)), self._hit, self._types))
+            self._hit = False
 
 
 _collector = _Collector()
@@ -66,8 +76,11 @@ def pytest_runtest_protocol(item, nextitem):
     yield
     row = {"test": item.nodeid, "wall_s": round(time.perf_counter() - start, 2),
            "worker": os.environ.get("PYTEST_XDIST_WORKER", "main"),
-           "compiles": [[name, round(s, 3)] for name, s, hit in _collector.events if not hit],
-           "cache_hits": [name for name, _, hit in _collector.events if hit]}
+           # each compile: program, seconds, a digest of its input types and their last 300 characters (the
+           # weights come first and are the same for every input size; the inputs, and what tells them apart, last)
+           "compiles": [[name, round(s, 3), hashlib.sha1(types.encode()).hexdigest()[:12], types[-300:]]
+                        for name, s, hit, types in _collector.events if not hit],
+           "cache_hits": [name for name, _, hit, _ in _collector.events if hit]}
     path = _report_path()
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("a") as f:  # one short line per test: appends from the workers do not interleave
@@ -76,8 +89,8 @@ def pytest_runtest_protocol(item, nextitem):
 
 def summarise(rows: list[dict], top: int = 25) -> str:
     """The report's text: totals, the tests with most compile time, the most compiled programs."""
-    compile_s = {r["test"]: sum(s for _, s in r["compiles"]) for r in rows}
-    small = [(r["test"], s) for r in rows for _, s in r["compiles"] if s < SMALL_S]
+    compile_s = {r["test"]: sum(c[1] for c in r["compiles"]) for r in rows}
+    small = [(r["test"], c[1]) for r in rows for c in r["compiles"] if c[1] < SMALL_S]
     lines = [f"{len(rows)} tests, {sum(r['wall_s'] for r in rows):.0f} s of test time, "
              f"{sum(compile_s.values()):.0f} s compiling ({sum(len(r['compiles']) for r in rows)} programs, "
              f"{len(small)} under {SMALL_S} s taking {sum(s for _, s in small):.0f} s), "
@@ -86,12 +99,21 @@ def summarise(rows: list[dict], top: int = 25) -> str:
     for r in sorted(rows, key=lambda r: -compile_s[r["test"]])[:top]:
         lines.append(f"{r['wall_s']:10.1f} | {compile_s[r['test']]:9.1f} | {len(r['compiles']):8d} | {r['test']}")
     per_name, count = Counter(), Counter()
+    same, where = Counter(), {}
     for r in rows:
-        for name, s in r["compiles"]:
+        for name, s, *types in r["compiles"]:
             per_name[name] += s
             count[name] += 1
+            if s >= SMALL_S and types:  # compiled again for the same input types: another function or static
+                key = (name, types[0])  # argument of that name, or another worker before the persistent cache held it
+                same[key] += s
+                where.setdefault(key, []).append(r["test"].split("::")[-1][:50])
     lines += ["", "compile s | times | program"]
     lines += [f"{s:9.1f} | {count[name]:5d} | {name}" for name, s in per_name.most_common(top)]
+    lines += ["", f"programs of {SMALL_S} s or more compiled more than once for the same input types:",
+              "compile s | times | program | tests"]
+    lines += [f"{s:9.1f} | {len(where[key]):5d} | {key[0]} | {', '.join(sorted(set(where[key])))[:200]}"
+              for key, s in same.most_common() if len(where[key]) > 1][:top]
     return "\n".join(lines)
 
 
