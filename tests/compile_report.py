@@ -99,21 +99,22 @@ def summarise(rows: list[dict], top: int = 25) -> str:
     for r in sorted(rows, key=lambda r: -compile_s[r["test"]])[:top]:
         lines.append(f"{r['wall_s']:10.1f} | {compile_s[r['test']]:9.1f} | {len(r['compiles']):8d} | {r['test']}")
     per_name, count = Counter(), Counter()
-    same, where = Counter(), {}
+    # (program, input-types digest) -> [(test, seconds)]: more than one entry is the same name and inputs compiled
+    # again (another function or static argument of that name, or another worker before the cache held it)
+    same: dict[tuple[str, str], list[tuple[str, float]]] = {}
     for r in rows:
         for name, s, *types in r["compiles"]:
             per_name[name] += s
             count[name] += 1
-            if s >= SMALL_S and types:  # compiled again for the same input types: another function or static
-                key = (name, types[0])  # argument of that name, or another worker before the persistent cache held it
-                same[key] += s
-                where.setdefault(key, []).append(r["test"].split("::")[-1][:50])
+            if s >= SMALL_S and types:
+                same.setdefault((name, types[0]), []).append((r["test"].split("::")[-1][:50], s))
     lines += ["", "compile s | times | program"]
     lines += [f"{s:9.1f} | {count[name]:5d} | {name}" for name, s in per_name.most_common(top)]
+    again = sorted(((name, v) for (name, _), v in same.items() if len(v) > 1), key=lambda nv: -sum(s for _, s in nv[1]))
     lines += ["", f"programs of {SMALL_S} s or more compiled more than once for the same input types:",
               "compile s | times | program | tests"]
-    lines += [f"{s:9.1f} | {len(where[key]):5d} | {key[0]} | {', '.join(sorted(set(where[key])))[:200]}"
-              for key, s in same.most_common() if len(where[key]) > 1][:top]
+    lines += [f"{sum(s for _, s in v):9.1f} | {len(v):5d} | {name} | {', '.join(sorted({t for t, _ in v}))[:200]}"
+              for name, v in again[:top]]
     return "\n".join(lines)
 
 
