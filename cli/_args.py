@@ -62,10 +62,17 @@ def one_line(panel: str, prog: str) -> str:
     return f"{body} (see {prog} --help)" if body else ""
 
 
-def check_side(size: int, flag: str = "--size") -> None:
-    """A crop side the networks take: a multiple of 8 (their coarse grid) and at least 64."""
-    if size % 8 or size < 64:
-        raise UsageError(f"{flag} must be a multiple of 8 and >= 64, got {size}")
+def check_side(side: int | None, flag: str = "--side", minimum: int | None = None) -> None:
+    """A crop side the networks take (`ops.side.check_side`, at least `minimum` where given; None passes: the
+    command's default), as a usage error naming the flag."""
+    from onepose_jax.ops.side import MIN_SIDE
+    from onepose_jax.ops.side import check_side as rule
+
+    if side is not None:
+        try:
+            rule(side, flag, MIN_SIDE if minimum is None else minimum)
+        except ValueError as err:
+            raise UsageError(str(err)) from None
 
 
 def check_weights(path: Path | None) -> None:

@@ -3,7 +3,7 @@ weights (pose) or the SfM's stages on a finished reconstruction (sfm) against th
 one process.
 
 Pins the CPU affinity and torch's thread count before jax starts (XLA sizes its CPU thread pool from the
-affinity), runs the cases of `onepose_jax.eval.bench`, prints one block per case and a markdown table, and
+affinity), runs the cases of `onepose_jax.bench`, prints one block per case and a markdown table, and
 optionally writes everything as JSON (atomically).
 """
 
@@ -14,10 +14,10 @@ import os
 import shlex
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from onepose_jax.cli._args import UsageError, check_side, check_weights, parse
-from tyro.conf import Positional
+from tyro.conf import Positional, arg
 
 COMMAND = "bench"
 HELP = "benchmark our jitted networks against the torch reference (speed, FLOP/s, output agreement)"
@@ -66,8 +66,8 @@ class BenchArgs:
     """pose: matcher checkpoint folder (None: the shipped matcher_tiny)"""
     frames: int = 4
     """pose: evenly spaced query frames"""
-    size: int = 256
-    """pose: side of the query crops"""
+    side: Annotated[int | None, arg(aliases=("--size",))] = None
+    """pose: side of the query crops (None: the object model's, the side it was built at; another is refused)"""
     capture: Path | None = None
     """sfm: the captured object folder (None: the one the run's report.json names)"""
     pairs: int | None = None
@@ -108,16 +108,12 @@ def run(argv: list[str]) -> int:
         raise UsageError("the matcher benchmark needs --reference-repo (or pass --models loftr)")
     if args.reference_repo is not None:
         _check_reference(args.reference_repo)
-    try:
-        import kornia  # noqa: F401
-        import torch  # noqa: F401
-    except ImportError as err:
-        # an installation to fix, not a bug: a ValueError of ours is reported in one line (exit status 1)
-        raise ValueError(f"the torch reference needs the parity extra (pip install -e '.[parity]'): {err}") from None
-    from onepose_jax.eval.bench import pin_threads
+    from onepose_jax.bench.runner import pin_threads, require_torch
+
+    require_torch()
 
     threads = pin_threads(args.threads)  # before jax starts its CPU backend
-    from onepose_jax.eval.bench import BenchSettings, markdown_table, run_benchmarks
+    from onepose_jax.bench.runner import BenchSettings, markdown_table, run_benchmarks
 
     settings = BenchSettings(repeats=args.repeats or 5, warmup=args.warmup, points=args.points,
                              thresholds=args.thresholds, dtype=args.dtype, precision=args.precision,
@@ -141,13 +137,13 @@ def _run_sfm(args: BenchArgs, argv: list[str]) -> int:
     if args.pairs is not None and args.pairs < 1:
         raise UsageError(f"--pairs must be >= 1, got {args.pairs}")
     check_weights(args.loftr_weights)
-    from onepose_jax.eval.bench import pin_threads
+    from onepose_jax.bench.runner import pin_threads
 
     threads = pin_threads(args.threads)  # before jax starts its CPU backend
-    from onepose_jax.eval.bench_sfm import bench_sfm, markdown_summary
-    from onepose_jax.eval.match_eval import load_loftr_model
+    from onepose_jax.bench.sfm import bench_sfm, markdown_summary
+    from onepose_jax.nets.pretrained import load_network
 
-    loftr, _ = load_loftr_model(args.loftr_weights)
+    loftr, _ = load_network("loftr", args.loftr_weights)
     out = bench_sfm(args.reference_repo, loftr, args.model, capture=args.capture, max_pairs=args.pairs,
                     repeats=args.repeats or 1, warmup=args.warmup, log=lambda s: print(s, flush=True))
     return _finish(args, argv, out, threads, markdown_summary(out))
@@ -159,21 +155,21 @@ def _run_pose(args: BenchArgs, argv: list[str]) -> int:
     _check_reference(args.reference_repo)
     if args.frames < 1:
         raise UsageError(f"--frames must be >= 1, got {args.frames}")
-    check_side(args.size)
-    from onepose_jax.eval.bench import pin_threads
+    check_side(args.side)
+    from onepose_jax.bench.runner import pin_threads
 
     threads = pin_threads(args.threads)  # before jax starts its CPU backend
-    from onepose_jax.cli.estimate import load_matcher_weights
-    from onepose_jax.eval.bench import BenchSettings
-    from onepose_jax.eval.bench_pose import bench_pose, markdown_summary
+    from onepose_jax.bench.pose import bench_pose, markdown_summary
+    from onepose_jax.bench.runner import BenchSettings
+    from onepose_jax.nets.pretrained import load_network
     from onepose_jax.sfm.object_model import ObjectModel
 
     model_dir = args.model / "object_model" if (args.model / "object_model").is_dir() else args.model
     model = ObjectModel.load(model_dir)
-    net = load_matcher_weights(args.weights)
+    net, _ = load_network("matcher", args.weights)
     settings = BenchSettings(repeats=args.repeats or 5, warmup=args.warmup, dtype=args.dtype, precision=args.precision,
                              max_matches=None if args.max_matches == "default" else args.max_matches,
                              stages=not args.no_stages)
-    out = bench_pose(args.reference_repo, net, model, args.sequence, frames=args.frames, size=args.size,
+    out = bench_pose(args.reference_repo, net, model, args.sequence, frames=args.frames, side=args.side,
                      settings=settings, log=lambda s: print(s, flush=True))
     return _finish(args, argv, out, threads, markdown_summary(out))

@@ -21,9 +21,10 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from onepose_jax.cli._args import UsageError, check_side, check_weights, parse
+from tyro.conf import arg
 
 COMMAND = "demo"
 HELP = "render a held-out object, reconstruct it, estimate its poses in a test sequence (ours and SIFT)"
@@ -40,8 +41,9 @@ class DemoArgs:
     """output folder (capture/, models/, estimate/, <method>/, summary.json)"""
     object: str = "book"
     """bundled validation object to render (others: domino, stone, whitemug, vase)"""
-    size: int = 256
-    """side the reference and query crops are matched at, a multiple of 8 and >= 64"""
+    side: Annotated[int | None, arg(aliases=("--size",))] = None
+    """side the reference and query crops are matched at, a multiple of 8 and >= 64 (None: the side the 2D-3D
+    matcher was trained at, 256 for the shipped one)"""
     preset: Literal["bundled", "small", "tiny"] = "bundled"
     """render preset: the bundled set's own (16 reference views, 16 test frames, 512 px crops), 'small'
     (12 views, 4 test frames) or 'tiny' (also 64 px crops: a smoke test)"""
@@ -71,7 +73,7 @@ def _pick_object(name: str):
 
 def run(argv: list[str]) -> int:
     args = parse_args(argv)
-    check_side(args.size)
+    check_side(args.side)
     check_weights(args.weights)
     check_weights(args.loftr_weights)
     bundled, obj = _pick_object(args.object)
@@ -79,28 +81,28 @@ def run(argv: list[str]) -> int:
         import dataclasses
 
         bundled = dataclasses.replace(bundled, preset=args.preset)
-    from onepose_jax.cli.estimate import load_matcher_weights
     from onepose_jax.data.onepose import read_object
-    from onepose_jax.eval.estimate import EstimateConfig
-    from onepose_jax.eval.match_eval import load_loftr_model, render_objects
+    from onepose_jax.eval.match_eval import render_objects
     from onepose_jax.eval.pose_eval import run_pose_eval
     from onepose_jax.eval.report import methods_table
+    from onepose_jax.nets.pretrained import load_network, trained_side
     from onepose_jax.ops.files import atomic_write_text
 
     t_start = time.perf_counter()
-    loftr, _ = load_loftr_model(args.loftr_weights)  # before rendering: a bad checkpoint fails fast
-    net = load_matcher_weights(args.weights)
+    loftr, _ = load_network("loftr", args.loftr_weights)  # before rendering: a bad checkpoint fails fast
+    net, _ = load_network("matcher", args.weights)
+    side = args.side or trained_side(args.weights)
     out = args.out
     [(obj_dir, t_render)] = render_objects(bundled, [obj], out / "capture", reuse=False)
     seqs = read_object(obj_dir).sequence_dirs
-    result = run_pose_eval([obj_dir], out, net, loftr, config=EstimateConfig(size=args.size), sift=not args.no_sift,
+    result = run_pose_eval([obj_dir], out, net, loftr, side=side, sift=not args.no_sift,
                            force=True)
     summaries = result.summaries
     figures = {m: {"rates": s.mean_over_objects, "frames": sum(s.frames_per_object.values()),
                    "failed": sum(s.failed_per_object.values()),
                    "ms_per_frame": 1000 * sum(s.mean_time_s.values()) / len(s.mean_time_s)}
                for m, s in summaries.items()}
-    summary = {"object": obj.dir_name, "split": obj.split, "preset": bundled.preset, "size": args.size,
+    summary = {"object": obj.dir_name, "split": obj.split, "preset": bundled.preset, "side": side,
                "reference_sequence": seqs[0].name, "test_sequence": seqs[-1].name,
                "points": result.points[obj.dir_name],
                "seconds": {"render": t_render, **result.seconds[obj.dir_name], "total": time.perf_counter() - t_start},

@@ -1,17 +1,20 @@
 """`onepose estimate`: 6-DoF object poses of query sequences from an object model (SPEC 4, docs/pose.md).
 
-    onepose estimate MODEL SEQUENCE ... --out DIR [--weights W] [--size 256] [--pnp-threshold 3.3] [--no-refine]
-                     [--baseline sift] [--crop gt-box|detect] [--batch 4] [--no-pictures]
+    onepose estimate MODEL SEQUENCE ... --out DIR [--weights W] [--side S] [--pnp-threshold 3.3] [--no-refine]
+                     [--baseline sift] [--crop gt-box|detect] [--capture CAPTURE] [--batch 4] [--no-pictures]
+
+The query crops are matched at the side the object model was built at (it records it); `--side` (old name
+`--size`) may only repeat that side.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from onepose_jax.cli._args import UsageError, check_side, check_weights, parse
-from tyro.conf import Positional
+from tyro.conf import Positional, arg
 
 COMMAND = "estimate"
 HELP = "6-DoF poses of query sequences against an object model (matcher or SIFT), PnP-RANSAC, refinement"
@@ -33,8 +36,8 @@ class EstimateArgs:
     """matcher checkpoint folder (None: the shipped matcher_tiny)"""
     baseline: Literal["none", "sift"] = "none"
     """sift: also estimate with the SIFT 2D-3D baseline (a SIFT SfM of the model's own reference images)"""
-    size: int = 256
-    """side of the query crops (the side the model was reconstructed at)"""
+    side: Annotated[int | None, arg(aliases=("--size",))] = None
+    """side of the query crops (None: the object model's own, the side it was built at; another side is refused)"""
     thr: float | None = None
     """coarse match threshold (None: the checkpoint's)"""
     pnp_threshold: float = 3.3
@@ -47,6 +50,9 @@ class EstimateArgs:
     previous pose (no true pose needed)"""
     loftr_weights: Path | None = None
     """LoFTR checkpoint of the detector (--crop detect; None: the shipped loftr_sfm_tiny)"""
+    capture: Path | None = None
+    """the capture folder the model was built from, for --crop detect and --baseline sift (None: the one its
+    provenance records; either way it must hold the model's reference images unchanged)"""
     batch: int = 4
     """query frames per call of the matcher (padded to a power of two; the poses do not depend on it)"""
     no_pictures: bool = False
@@ -61,7 +67,7 @@ def run(argv: list[str]) -> int:
     args = parse_args(argv)
     if not args.sequences:
         raise UsageError("name at least one query sequence folder")
-    check_side(args.size)
+    check_side(args.side)
     if args.batch < 1:
         raise UsageError(f"--batch must be >= 1, got {args.batch}")
     check_weights(args.weights)
@@ -72,45 +78,37 @@ def run(argv: list[str]) -> int:
             raise FileNotFoundError(f"{s}: not a sequence folder of the OnePose layout (no color/)")
         if args.crop == "detect" and not (s / "color_full").is_dir():
             raise FileNotFoundError(f"{s}: --crop detect needs the full frames (no color_full/)")
-    from onepose_jax.eval.estimate import EstimateConfig, estimate_methods, sift_baseline
-    from onepose_jax.eval.match_2d3d import matcher_2d3d
+    from onepose_jax.eval.pose_eval import estimate_methods, sequence_keys
     from onepose_jax.eval.report import format_table
+    from onepose_jax.nets.pretrained import load_network
     from onepose_jax.ops.pnp import PnPConfig
+    from onepose_jax.pose.estimate import EstimateConfig
+    from onepose_jax.pose.matchers import matcher_2d3d, resolve_side
     from onepose_jax.sfm.object_model import ObjectModel
 
+    sequence_keys(args.sequences)  # two sequences of one key would overwrite each other: refused up front
     model = ObjectModel.load(model_dir)
-    config = EstimateConfig(size=args.size, batch=args.batch, crop=args.crop, pnp=PnPConfig(threshold_px=args.pnp_threshold),
-                            refine=not args.no_refine)
-    net = load_matcher_weights(args.weights)
+    try:
+        resolve_side(model.side, args.side, "--side")
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    config = EstimateConfig(side=args.side, batch=args.batch, crop=args.crop,
+                            pnp=PnPConfig(threshold_px=args.pnp_threshold), refine=not args.no_refine)
+    net, _ = load_network("matcher", args.weights)
     methods = {"ours": matcher_2d3d(net, model, args.thr, max_batch=args.batch)}
     if args.baseline == "sift":
-        methods["sift"] = sift_baseline(model, args.out / "sift_sfm", args.size)
+        from onepose_jax.eval.sift import sift_baseline
+
+        methods["sift"] = sift_baseline(model, args.out / "sift_sfm", args.capture)
     detector = None
     if args.crop == "detect":
-        from onepose_jax.eval.detect import DetectConfig, Detector, reference_views
-        from onepose_jax.eval.match_eval import load_loftr_model
+        from onepose_jax.pose.detect import DetectConfig, Detector, reference_views
 
-        loftr, _ = load_loftr_model(args.loftr_weights)
-        detector = Detector(loftr, reference_views(model, DetectConfig().references))
+        loftr, _ = load_network("loftr", args.loftr_weights)
+        detector = Detector(loftr, reference_views(model, DetectConfig().references, args.capture))
     summaries = estimate_methods(methods, list(args.sequences), args.out, config, pictures=not args.no_pictures,
                                  detector=detector)
     for method, (summary, _) in summaries.items():
         print(f"{method}:\n{format_table(summary)}")
     print(f"wrote {args.out}")
     return 0
-
-
-def load_matcher_weights(weights: Path | None):
-    """The 2D-3D matcher of a checkpoint folder, or the shipped matcher_tiny when `weights` is None."""
-    if weights is None:
-        from onepose_jax.nets.pretrained import load_matcher
-
-        return load_matcher()[0]
-    from onepose_jax.nets.checkpoint import load_model
-    from onepose_jax.nets.matcher import OnePosePlusMatcher
-
-    net, _ = load_model(weights)
-    if not isinstance(net, OnePosePlusMatcher):
-        raise ValueError(f"--weights {weights} holds a {type(net).__name__}, not a OnePose++ matcher")
-    net.eval()
-    return net

@@ -13,8 +13,10 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
-from onepose_jax.cli._args import UsageError, check_weights, parse
+from onepose_jax.cli._args import UsageError, check_side, check_weights, parse
+from tyro.conf import arg
 
 COMMAND = "evaluate"
 HELP = "match precision, matches per pair and pose AUC of LoFTR vs SIFT on held-out pairs (per object)"
@@ -29,8 +31,8 @@ class EvaluateArgs:
     """rendered object folders (`onepose render`); none: render the bundled validation objects to <out>/captures"""
     weights: Path | None = None
     """LoFTR checkpoint folder (None: the shipped loftr_sfm_tiny weights)"""
-    size: int = 192
-    """square image side, a positive multiple of 8"""
+    side: Annotated[int, arg(aliases=("--size",))] = 192
+    """square image side of the pairs, a positive multiple of 8"""
     rendered: int = 100
     """rendered pairs"""
     homography: int = 30
@@ -56,8 +58,7 @@ def parse_args(argv: list[str]) -> EvaluateArgs:
 def check(args: EvaluateArgs) -> None:
     """The command line's checks that need no heavy import (UsageError / FileNotFoundError / CaptureError):
     the flags, then every capture frame (decoded, sizes and poses checked)."""
-    if args.size % 8 or args.size <= 0:
-        raise UsageError(f"--size must be a positive multiple of 8, got {args.size}")
+    check_side(args.side, minimum=8)
     for name in ("rendered", "homography"):
         if getattr(args, name) < 0:
             raise UsageError(f"--{name} must be >= 0, got {getattr(args, name)}")
@@ -76,8 +77,9 @@ def run(argv: list[str]) -> int:
     check(args)
     from onepose_jax.eval import match_eval as me
     from onepose_jax.eval import match_quality as mq
+    from onepose_jax.nets.pretrained import load_network
 
-    model, _ = me.load_loftr_model(args.weights)  # before rendering: a bad checkpoint fails fast
+    model, _ = load_network("loftr", args.weights)  # before rendering: a bad checkpoint fails fast
     args.out.mkdir(parents=True, exist_ok=True)
     captures = list(args.captures)
     if not captures:
@@ -89,12 +91,12 @@ def run(argv: list[str]) -> int:
 
     t0 = time.perf_counter()
     sets = me.pair_sets(captures, rendered=args.rendered, homography=args.homography, stereo=not args.no_stereo,
-                        seed=args.seed, size=args.size)
+                        seed=args.seed, size=args.side)
     result = me.run_match_eval(captures, matchers, sets, pictures=(
         (lambda m, obj: args.out / "pictures" / f"{m}_{obj}.png") if args.pictures else None))
     report = result.report
     report["settings"] = {"captures": [str(c) for c in captures], "weights": str(args.weights or "shipped"),
-                          "size": args.size, "seed": args.seed, "seconds": time.perf_counter() - t0}
+                          "side": args.side, "seed": args.seed, "seconds": time.perf_counter() - t0}
     mq.write_report(report, args.out / "report.json")
     print(f"\n{result.table()}")
     print(f"\nwrote {args.out / 'report.json'} ({report['settings']['seconds']:.0f} s)")

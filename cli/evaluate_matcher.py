@@ -1,7 +1,7 @@
 """`onepose evaluate-matcher`: 2D-3D match quality of a OnePose++ matcher on held-out rendered objects, beside the
 SIFT 2D-3D baseline on the same frames (docs/training.md).
 
-    onepose evaluate-matcher CAPTURE ... --models MODEL ... --out DIR [--weights W] [--size 256] [--frames 16]
+    onepose evaluate-matcher CAPTURE ... --models MODEL ... --out DIR [--weights W] [--side S] [--frames 16]
 """
 
 from __future__ import annotations
@@ -9,9 +9,10 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 from onepose_jax.cli._args import UsageError, check_side, check_weights, parse
-from tyro.conf import Positional
+from tyro.conf import Positional, arg
 
 COMMAND = "evaluate-matcher"
 HELP = "2D-3D match precision and matches per frame of a matcher on held-out objects, beside SIFT"
@@ -30,8 +31,8 @@ class EvaluateMatcherArgs:
     """matcher checkpoint folder (`onepose train export`, `onepose convert`; None: the shipped matcher_tiny)"""
     out: Path = Path("out/evaluate_matcher")
     """output folder (match_2d3d.json, SIFT COLMAP files)"""
-    size: int = 256
-    """side of the query crops (the side the models were reconstructed at)"""
+    side: Annotated[int | None, arg(aliases=("--size",))] = None
+    """side of the query crops (None: each object model's own, the side it was built at; another is refused)"""
     frames: int = 16
     """test frames per object (evenly spaced)"""
     px: float = 3.0
@@ -51,27 +52,19 @@ def run(argv: list[str]) -> int:
     if len(args.models) != len(args.captures):
         raise UsageError(f"--models names {len(args.models)} object models for {len(args.captures)} captures: "
                          "give one per capture, in the same order")
-    check_side(args.size)
+    check_side(args.side)
     check_weights(args.weights)
     for m in args.models:
         if not m.is_dir():
             raise FileNotFoundError(f"{m}: no such object model folder")
     from onepose_jax.eval.match_2d3d import evaluate_objects, table
-    from onepose_jax.nets.checkpoint import checkpoint_sha256, load_model
-    from onepose_jax.nets.matcher import OnePosePlusMatcher
+    from onepose_jax.nets.checkpoint import checkpoint_sha256
+    from onepose_jax.nets.pretrained import load_network, weights_path
     from onepose_jax.ops.files import atomic_write_text
 
-    if args.weights is None:
-        from onepose_jax.nets.pretrained import load_matcher, weights_path
-
-        matcher, _ = load_matcher()
-        folder = weights_path("matcher_tiny")
-    else:
-        matcher, _ = load_model(args.weights)
-        folder = args.weights
-        if not isinstance(matcher, OnePosePlusMatcher):
-            raise ValueError(f"--weights {args.weights} holds a {type(matcher).__name__}, not a OnePose++ matcher")
-    res = evaluate_objects(args.captures, args.models, matcher, args.out / "sift", size=args.size,
+    matcher, _ = load_network("matcher", args.weights)
+    folder = weights_path("matcher_tiny") if args.weights is None else args.weights
+    res = evaluate_objects(args.captures, args.models, matcher, args.out / "sift", side=args.side,
                            frames=args.frames, px=args.px, thr=args.thr, sift=not args.no_sift)
     res["weights"] = f"{folder.name}@sha256:{checkpoint_sha256(folder)}"
     args.out.mkdir(parents=True, exist_ok=True)

@@ -15,10 +15,10 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from onepose_jax.cli._args import check_side, check_weights, parse
-from tyro.conf import Positional
+from tyro.conf import Positional, arg
 
 COMMAND = "evaluate-poses"
 HELP = "held-out 6-DoF pose figures over several objects (reconstruct + estimate), ours beside SIFT"
@@ -39,8 +39,9 @@ class EvaluatePosesArgs:
     """2D-3D matcher checkpoint folder (None: the shipped matcher_tiny)"""
     loftr_weights: Path | None = None
     """LoFTR checkpoint of the SfM and the detector (None: the shipped loftr_sfm_tiny)"""
-    size: int = 256
-    """side of the reference and query crops, a multiple of 8 and >= 64"""
+    side: Annotated[int | None, arg(aliases=("--size",))] = None
+    """side the reference and query crops are matched at, a multiple of 8 and >= 64 (None: the side the 2D-3D
+    matcher was trained at, 256 for the shipped one)"""
     crop: Literal["gt-box", "detect"] = "gt-box"
     """how the query crops are found (`onepose estimate --crop`)"""
     no_sift: bool = False
@@ -55,30 +56,32 @@ def parse_args(argv: list[str]) -> EvaluatePosesArgs:
 
 def run(argv: list[str]) -> int:
     args = parse_args(argv)
-    check_side(args.size)
+    check_side(args.side)
     check_weights(args.weights)
     check_weights(args.loftr_weights)
     for c in args.captures:
         if not (c / "box3d_corners.txt").is_file():
             raise FileNotFoundError(f"{c}: not an object folder of the OnePose layout (no box3d_corners.txt)")
-    from onepose_jax.cli.estimate import load_matcher_weights
-    from onepose_jax.eval.estimate import EstimateConfig
-    from onepose_jax.eval.match_eval import load_loftr_model, render_objects
+    from onepose_jax.eval.match_eval import render_objects
     from onepose_jax.eval.pose_eval import run_pose_eval
     from onepose_jax.eval.report import format_table, methods_table
+    from onepose_jax.nets.pretrained import load_network, trained_side
     from onepose_jax.ops.files import atomic_write_text
+    from onepose_jax.pose.estimate import EstimateConfig
 
-    loftr, _ = load_loftr_model(args.loftr_weights)  # before rendering: a bad checkpoint fails fast
-    net = load_matcher_weights(args.weights)
+    loftr, _ = load_network("loftr", args.loftr_weights)  # before rendering: a bad checkpoint fails fast
+    net, _ = load_network("matcher", args.weights)
+    side = args.side or trained_side(args.weights)
     captures = list(args.captures)
     if not captures:
         from onepose_jax.data.synth import load_bundled
 
         bundled = load_bundled("default")
         captures = [d for d, _ in render_objects(bundled, bundled.split("val"), args.out / "captures")]
-    result = run_pose_eval(captures, args.out, net, loftr, config=EstimateConfig(size=args.size, crop=args.crop),
+    result = run_pose_eval(captures, args.out, net, loftr, config=EstimateConfig(crop=args.crop),
+                           side=side,
                            sift=not args.no_sift, force=args.force)
-    report = {"captures": [str(c) for c in captures], "crop": args.crop, "size": args.size,
+    report = {"captures": [str(c) for c in captures], "crop": args.crop, "side": side,
               "weights": str(args.weights or "matcher_tiny (shipped)"), "points": result.points,
               "seconds": result.seconds,
               "mean_over_objects": {m: s.mean_over_objects for m, s in result.summaries.items()},

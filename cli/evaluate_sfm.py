@@ -1,16 +1,17 @@
 """`onepose evaluate-sfm`: point-cloud accuracy and completeness of our SfM (coarse, refined) and a SIFT SfM against
 the true meshes of rendered captures (docs/sfm.md).
 
-    onepose evaluate-sfm [CAPTURE ...] --out DIR [--objects NAMES] [--crop-size 256] [--weights W]
+    onepose evaluate-sfm [CAPTURE ...] --out DIR [--objects NAMES] [--side 256] [--weights W]
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
-from onepose_jax.cli._args import UsageError, check_weights, parse
-from tyro.conf import Positional
+from onepose_jax.cli._args import UsageError, check_side, check_weights, parse
+from tyro.conf import Positional, arg
 
 COMMAND = "evaluate-sfm"
 HELP = "point-cloud accuracy/completeness of our SfM (coarse, refined) and SIFT SfM against the true meshes"
@@ -27,8 +28,8 @@ class EvaluateSfmArgs:
     """output folder (models, sfm_eval.json)"""
     objects: str = "cereal,duck,toy,lamp,book,domino,stone,whitemug"
     """bundled objects to render when no captures are given (comma-separated names)"""
-    crop_size: int = 256
-    """crop side of the rendered reference views"""
+    side: Annotated[int, arg(aliases=("--crop-size",))] = 256
+    """crop side of the rendered reference views, the side they are reconstructed at"""
     frames: int = 16
     """reference views per object (rendered)"""
     down_ratio: int = 1
@@ -45,15 +46,13 @@ class EvaluateSfmArgs:
 
 def run(argv: list[str]) -> int:
     args = parse(EvaluateSfmArgs, argv, prog="onepose evaluate-sfm")
-    if args.crop_size % 8 or args.crop_size < 64:
-        raise UsageError(f"--crop-size must be a multiple of 8 and >= 64, got {args.crop_size}")
+    check_side(args.side)
     check_weights(args.weights)
     import dataclasses
 
-    from onepose_jax.eval.match_eval import load_loftr_model
     from onepose_jax.eval.sfm_eval import evaluate_objects, table
     from onepose_jax.nets.checkpoint import checkpoint_sha256
-    from onepose_jax.nets.pretrained import weights_path
+    from onepose_jax.nets.pretrained import load_network, weights_path
     from onepose_jax.sfm.reconstruct import ReconstructConfig
 
     captures = list(args.captures)
@@ -66,14 +65,14 @@ def run(argv: list[str]) -> int:
         unknown = [n for n in wanted if n not in by_name]
         if unknown:
             raise UsageError(f"--objects: no bundled object {unknown} (choose from {', '.join(by_name)})")
-        cfg = dataclasses.replace(PRESETS["default"], frames=args.frames, test_frames=2, crop_size=args.crop_size)
+        cfg = dataclasses.replace(PRESETS["default"], frames=args.frames, test_frames=2, crop_size=args.side)
         for n in wanted:
             obj = by_name[n]
             target = args.out / "captures" / obj.dir_name
             if not (target / "render.json").is_file():
                 render_capture(obj.spec, target, seed=bundled.seed, config=for_split(cfg, obj.split))
             captures.append(target)
-    model, _ = load_loftr_model(args.weights)
+    model, _ = load_network("loftr", args.weights)
     folder = args.weights if args.weights is not None else weights_path("loftr_sfm_tiny")
     config = ReconstructConfig(down_ratio=args.down_ratio, covis_num=args.covis_num,
                                every_neighbour=args.every_neighbour)

@@ -1,6 +1,11 @@
 """`onepose reconstruct`: the keypoint-free SfM of a reference capture into an object model (docs/sfm.md).
 
     onepose reconstruct CAPTURE_OBJECT_DIR --out MODEL_DIR [--sequences 0 ...] [--weights W] [--down-ratio 5]
+                        [--side S] [--matcher-weights M]
+
+The model is built at the side its 2D-3D matcher was trained at (the shipped matcher_tiny's 256, or that of
+`--matcher-weights`), whatever the capture's crop size; the model records it and `onepose estimate` matches
+its queries at that side.
 
 Writes MODEL_DIR/object_model/ (points, features, tracks, provenance), model_refined.ply, model_coarse.ply, the
 COLMAP work folder and report.json; a killed run resumes from its last finished stage (`--force` redoes all).
@@ -10,10 +15,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
-from onepose_jax.cli._args import UsageError, check_weights, parse
-from tyro.conf import Positional
+from onepose_jax.cli._args import UsageError, check_side, check_weights, parse
+from tyro.conf import Positional, arg
 
 COMMAND = "reconstruct"
 HELP = "keypoint-free SfM: a reference capture (OnePose layout) -> an object model and its point clouds"
@@ -42,8 +47,12 @@ class ReconstructArgs:
     """two-view verification: COLMAP's RANSAC (the reference's) or the epipolar test under the known poses"""
     no_refine: bool = False
     """skip the fine matching and depth solve (the coarse model only)"""
-    image_size: int | None = None
-    """resize the square crops to this side before matching (None: as they are; 256 is 4x faster than 512)"""
+    side: Annotated[int | None, arg(aliases=("--image-size",))] = None
+    """side the square crops are resized to before matching (None: the side the matcher of --matcher-weights
+    was trained at; the crops' own side where that checkpoint does not record one)"""
+    matcher_weights: Path | None = None
+    """the 2D-3D matcher checkpoint the model is built for (its trained side is the default --side; None: the
+    shipped matcher_tiny)"""
     force: bool = False
     """redo every stage even when its output is there"""
     no_progress: bool = False
@@ -56,6 +65,7 @@ def parse_args(argv: list[str]) -> ReconstructArgs:
 
 def run(argv: list[str]) -> int:
     args = parse_args(argv)
+    check_side(args.side)
     if args.down_ratio < 1:
         raise UsageError(f"--down-ratio must be >= 1, got {args.down_ratio}")
     if args.covis_num < 1:
@@ -65,16 +75,17 @@ def run(argv: list[str]) -> int:
     if args.out.exists() and not args.out.is_dir():
         raise UsageError(f"--out {args.out} is a file")
     check_weights(args.weights)
-    from onepose_jax.eval.match_eval import load_loftr_model
+    check_weights(args.matcher_weights)
     from onepose_jax.nets.checkpoint import checkpoint_sha256
-    from onepose_jax.nets.pretrained import weights_path
+    from onepose_jax.nets.pretrained import load_network, trained_side, weights_path
     from onepose_jax.sfm.reconstruct import ReconstructConfig, read_capture, reconstruct
 
+    side = args.side or trained_side(args.matcher_weights)
     config = ReconstructConfig(sequences=args.sequences, down_ratio=args.down_ratio, covis_num=args.covis_num,
                                every_neighbour=args.every_neighbour, verification=args.verification,
-                               refine=not args.no_refine, image_size=args.image_size)
+                               refine=not args.no_refine, side=side)
     read_capture(args.capture, config)  # the capture is checked before a network loads
-    model, _ = load_loftr_model(args.weights)
+    model, _ = load_network("loftr", args.weights)
     folder = args.weights if args.weights is not None else weights_path("loftr_sfm_tiny")
     weights_id = f"{folder.name}@sha256:{checkpoint_sha256(folder)}"
     obj, report = reconstruct(args.capture, args.out, model, config, weights_id=weights_id, force=args.force,
@@ -82,7 +93,7 @@ def run(argv: list[str]) -> int:
     st = report["stages"]
     print(f"{args.capture.name}: {report['frames']} frames, {st['pairs']['count']} pairs, "
           f"{st['coarse']['matches']} coarse matches, {st['triangulate']['points']} triangulated -> "
-          f"{obj.num_points} points in {report['seconds']:.1f} s")
+          f"{obj.num_points} points at {obj.side} px in {report['seconds']:.1f} s")
     print(f"wrote {args.out / 'object_model'}, {args.out / 'model_refined.ply'}, {args.out / 'model_coarse.ply'}, "
           f"{args.out / 'report.json'}")
     return 0

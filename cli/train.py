@@ -253,10 +253,22 @@ def export_checkpoint(workdir: str | Path, out: str | Path, step: str = "best", 
     state = ocp.StandardCheckpointer().restore((ckdir / str(chosen) / "state").absolute(), target)
     trained = merge_model(graphdef, state["params"], state["rest"], train=False)
     meta = {"source_run": str(workdir), "step": chosen, "validation": metas[chosen].get("metrics"),
-            "samples_seen": metas[chosen].get("samples_seen"), **(metadata or {})}
+            "samples_seen": metas[chosen].get("samples_seen"), "side": _trained_side(extra), **(metadata or {})}
     path = save_model(out, trained, model_cfg, metadata=json.loads(json.dumps(meta, default=float)),
                       overwrite=overwrite)
     return path, chosen
+
+
+def _trained_side(extra: dict) -> int | None:
+    """The side of the square crops a run trained at (its task config's `size`), recorded in the exported
+    checkpoint (`nets.pretrained.trained_side`); None where the run's config does not say."""
+    from onepose_jax.ops.files import ConfigError, decode_config
+
+    try:
+        side = getattr(decode_config(extra["task"]), "size", None)
+    except (KeyError, TypeError, ConfigError):
+        return None
+    return None if side is None else int(side)
 
 
 def _plot_curve(args) -> int:

@@ -8,6 +8,7 @@ __all__, __getattr__, __dir__ = lazy_exports(__name__, {
     "validate": ("CaptureError",),
     "onepose": ("ObjectCapture", "Sequence", "read_box", "read_object", "read_sequence", "write_frame"),
     "views": ("RenderedViews",),
+    "view_pairs": ("PairConfig", "ViewPairs"),
     "homography": ("HomographyConfig", "homography_pair"),
     "arkit": ("import_arkit",),
     "colmap_import": ("import_colmap",),

@@ -38,6 +38,33 @@ def _out_wh(out_size: int | tuple[int, int]) -> tuple[int, int]:
     return w, h
 
 
+def resize_map(r: float) -> np.ndarray:
+    """The pixel map [3, 3] of an image resized by the factor r (cv2.resize, pixel centres):
+    ``x' = r x + (r - 1) / 2``; a resized image's K is ``resize_map(r) @ K``."""
+    return np.array([[r, 0.0, (r - 1) / 2], [0.0, r, (r - 1) / 2], [0.0, 0.0, 1.0]])
+
+
+def unresize_pixels(xy: np.ndarray, r: float | np.ndarray) -> np.ndarray:
+    """Pixels [n, 2] of an image resized by r (one factor, or one per row [n]) mapped back to the image's own
+    pixels: the inverse of `resize_map`."""
+    r = np.asarray(r, np.float64)
+    r = r[:, None] if r.ndim == 1 else r
+    return (np.asarray(xy, np.float64) - (r - 1) / 2) / r
+
+
+def resize_square(image: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray]:
+    """A square image [S, S(, C)] resized to [side, side(, C)] (area interpolation when it shrinks, linear when it
+    grows) and the pixel map [3, 3] of the resize (`resize_map`); ValueError for a non-square image."""
+    image = np.asarray(image)
+    if image.ndim < 2 or image.shape[0] != image.shape[1]:
+        raise ValueError(f"a square image is needed, got {image.shape[1]}x{image.shape[0]}")
+    r = side / image.shape[0]
+    if r == 1:
+        return image, np.eye(3)
+    out = cv2.resize(image, (side, side), interpolation=cv2.INTER_AREA if r < 1 else cv2.INTER_LINEAR)
+    return out, resize_map(r)
+
+
 def box_from_corners(corners_2d: np.ndarray) -> np.ndarray:
     """Integer 2D box of projected 3D-box corners, as the reference computes it.
 

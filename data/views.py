@@ -20,6 +20,7 @@ from onepose_jax.data.crop import (
     crop_from_corners,
     crop_image,
     crop_intrinsics,
+    resize_square,
 )
 from onepose_jax.data.homography import warp_antialiased
 from onepose_jax.data.onepose import COLOR, CaptureError, read_object, read_sequence
@@ -136,10 +137,8 @@ class RenderedViews:
             crop = _read_gray(str(seq.image_paths[i]))
             if crop.shape[0] != crop.shape[1]:
                 raise CaptureError(f"{seq.image_paths[i]}: color/ crops must be square, got {crop.shape}")
-            r = size / crop.shape[0]
-            A_res = np.array([[r, 0, (r - 1) / 2], [0, r, (r - 1) / 2], [0, 0, 1.0]])
-            interp = cv2.INTER_AREA if r < 1 else cv2.INTER_LINEAR
-            image = cv2.resize(crop, (size, size), interpolation=interp).astype(np.float32) / 255.0
+            resized, A_res = resize_square(crop, size)
+            image = resized.astype(np.float32) / 255.0
             K = A_res @ seq.K_crop[i]
             A = (K @ np.linalg.inv(K_full))[:2]  # full frame -> view
             depth = crop_image(depth_full, A, size, cv2.INTER_NEAREST)

@@ -1,11 +1,11 @@
 """LoFTR against SIFT on held-out pairs: the pipeline behind `onepose evaluate`.
 
-`load_loftr_model` (a checkpoint folder or the shipped weights) -> `make_matchers` (one LoFTR per coarse
-threshold, SIFT) -> `pair_sets` (rendered pairs of held-out captures, homographies of held-out photographs,
+`nets.pretrained.load_network("loftr", weights)` (a checkpoint folder or the shipped weights) -> `make_matchers`
+(one LoFTR per coarse threshold, SIFT) -> `pair_sets` (rendered pairs of held-out captures, homographies of held-out photographs,
 the Middlebury stereo pair) -> `run_match_eval`: every matcher on the same pairs
 (`match_quality.evaluate_matchers`), rendered pairs broken down per object and texture class, the first
-rendered pair of each object drawn, and the tables (docs/match_quality.md). `render_objects` and
-`load_loftr_model` also serve `onepose demo` and `onepose estimate`.
+rendered pair of each object drawn, and the tables (docs/match_quality.md). `render_objects` also
+serves `onepose demo` and `onepose evaluate-poses`.
 """
 
 from __future__ import annotations
@@ -15,11 +15,10 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 from onepose_jax.eval import match_quality as mq
-
-#: image0, image1 (H, W) float in [0, 1] -> kpts0 (M, 2), kpts1 (M, 2) in pixels (x, y), confidence (M,)
-Matcher = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
+from onepose_jax.eval.sift import sift_matcher
+from onepose_jax.pose.matchers import Matcher2D2D as Matcher
+from onepose_jax.pose.matchers import loftr_matcher
 
 
 def render_objects(bundled, objects: Sequence, out: str | Path, *, reuse: bool = True,
@@ -44,29 +43,13 @@ def render_objects(bundled, objects: Sequence, out: str | Path, *, reuse: bool =
     return done
 
 
-def load_loftr_model(weights: str | Path | None = None):
-    """(LoFTR in eval mode, its config) from a checkpoint folder (`nets.checkpoint.save_model`: `onepose
-    convert`, `onepose train export`), or the shipped loftr_sfm_tiny weights when `weights` is None."""
-    from onepose_jax.nets.checkpoint import load_model
-    from onepose_jax.nets.configs import LoFTRConfig
-    from onepose_jax.nets.pretrained import load_loftr
-
-    if weights is None:
-        return load_loftr()
-    model, config = load_model(weights)
-    if not isinstance(config, LoFTRConfig):
-        raise ValueError(f"{weights}: holds a {type(config).__name__} network, not a LoFTR")
-    model.eval()
-    return model, config
-
-
 def make_matchers(model, thresholds: Sequence[float] = (), sift: bool = True) -> dict[str, Matcher]:
     """{"loftr": the checkpoint's threshold} or {"loftr@<thr>": ...} per coarse threshold, then "sift"."""
     matchers = {}
     for thr in thresholds or (None,):
-        matchers["loftr" if thr is None else f"loftr@{thr:g}"] = mq.loftr_matcher(model, thr)
+        matchers["loftr" if thr is None else f"loftr@{thr:g}"] = loftr_matcher(model, thr)
     if sift:
-        matchers["sift"] = mq.sift_matcher()
+        matchers["sift"] = sift_matcher()
     return matchers
 
 

@@ -2,7 +2,7 @@
 
 The protocol (docs/match_quality.md): a matcher `match(image0, image1) -> (kpts0 [M, 2], kpts1 [M, 2],
 conf [M])` (numpy, pixels (x, y), images [H, W] float32 grayscale in [0, 1]) runs on `data.pair.Pair` values
-(`eval/view_pairs.py`). (i) A match is correct when the true position of kpts0 in image 1 is within
+(`data/view_pairs.py`). (i) A match is correct when the true position of kpts0 in image 1 is within
 `precision_px` (3 px) of kpts1: the true position is kpts0 warped by H (homography pairs) or back-projected
 with depth0 and projected into camera 1 (every other pair), by the project's one depth warp
 (`ops.geometry.warp_with_depth`). A match whose kpts0 has no depth, lands behind camera 1 or outside image 1,
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -28,10 +28,10 @@ import cv2
 import numpy as np
 from onepose_jax.data.homography import EVAL_PHOTOS, HomographyConfig
 from onepose_jax.data.pair import Pair
-from onepose_jax.eval.view_pairs import PairConfig, ViewPairs
+from onepose_jax.data.view_pairs import PairConfig, ViewPairs
+from onepose_jax.eval.sift import to_uint8
 from onepose_jax.ops.geometry import rotation_error_deg, warp_with_depth
-
-Matcher = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
+from onepose_jax.pose.matchers import Matcher2D2D as Matcher
 
 
 @dataclass(frozen=True)
@@ -154,69 +154,6 @@ def error_auc(errors: Sequence[float], thresholds: Sequence[float] = (5.0, 10.0,
 
 
 # ---------------------------------------------------------------------------------------------- matchers
-
-
-def _to_uint8(image: np.ndarray) -> np.ndarray:
-    img = np.asarray(image)
-    if img.ndim != 2:
-        raise ValueError(f"matchers take grayscale images [H, W], got shape {img.shape}")
-    return np.clip(np.rint(img.astype(np.float64) * 255.0), 0, 255).astype(np.uint8)
-
-
-def sift_matcher(ratio: float = 0.8, max_features: int = 0) -> Matcher:
-    """Classical baseline: OpenCV SIFT (`cv2.SIFT_create(nfeatures=max_features)`, 0 = all) with brute-force
-    L2 2-NN and Lowe's ratio test; conf = 1 - d1 / d2 of the kept matches."""
-
-    sift = cv2.SIFT_create(nfeatures=int(max_features))
-
-    def match(image0: np.ndarray, image1: np.ndarray):
-        kp0, des0 = sift.detectAndCompute(_to_uint8(image0), None)
-        kp1, des1 = sift.detectAndCompute(_to_uint8(image1), None)
-        empty = (np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, np.float32))
-        if des0 is None or des1 is None or len(kp0) < 1 or len(kp1) < 2:
-            return empty
-        knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(des0, des1, k=2)
-        good = [(m.queryIdx, m.trainIdx, 1.0 - m.distance / max(n.distance, 1e-12))
-                for m, n in (p for p in knn if len(p) == 2) if m.distance < ratio * n.distance]
-        if not good:
-            return empty
-        q, t, c = (np.asarray(v) for v in zip(*good, strict=True))
-        pts0 = np.array([kp0[i].pt for i in q], np.float32)
-        pts1 = np.array([kp1[i].pt for i in t], np.float32)
-        return pts0, pts1, c.astype(np.float32)
-
-    return match
-
-
-def _loftr_forward(m, a, b, thr):
-    out = m(a, b, thr=thr)
-    return out.mkpts0_f, out.mkpts1_f, out.mconf, out.valid
-
-
-def loftr_matcher(model, thr: float | None = None) -> Matcher:
-    """A `nets.loftr.LoFTR` model (eval mode) as a Matcher: one pair per call, fine matches `mkpts0_f` /
-    `mkpts1_f` of the valid rows, conf = mconf; thr: coarse match threshold (None = the model config's);
-    image sides must be multiples of 8. The jitted forward's programs are shared by every model of the same
-    structure, image size and threshold (validation during training does not recompile at each call). Each call
-    reads the model's weights as they are then; its mode is the one at creation (`nets.jitted.bind`)."""
-    import jax.numpy as jnp
-    from onepose_jax.nets.jitted import bind
-
-    forward = bind(_loftr_forward, model, ("thr",))
-
-    def match(image0: np.ndarray, image1: np.ndarray):
-        for im in (image0, image1):
-            if im.ndim != 2 or im.shape[0] % 8 or im.shape[1] % 8:
-                raise ValueError(f"LoFTR needs grayscale images with sides multiple of 8, got {im.shape}")
-        a = jnp.asarray(image0, jnp.float32)[None, :, :, None]
-        b = jnp.asarray(image1, jnp.float32)[None, :, :, None]
-        k0, k1, conf, valid = (np.asarray(x)[0] for x in forward(a, b, thr=thr))
-        return k0[valid], k1[valid], conf[valid]
-
-    return match
-
-
-# --------------------------------------------------------------------------------------------- pair sets
 
 
 def heldout_pairs(capture_dirs: Sequence[str | Path], n: int, seed: int, min_deg: float = 10.0,
@@ -370,7 +307,7 @@ def draw_pair_matches(pair: Pair, kpts0: np.ndarray, kpts1: np.ndarray,
     from onepose_jax.eval.pictures import draw_matches_2d2d
 
     err = match_errors(pair, kpts0, kpts1, config)
-    img0, img1 = _to_uint8(pair.image0), _to_uint8(pair.image1)
+    img0, img1 = to_uint8(pair.image0), to_uint8(pair.image1)
     return draw_matches_2d2d(img0, img1, kpts0, kpts1, correct=err < config.precision_px)
 
 

@@ -35,12 +35,11 @@ BOX_EDGES = np.array(
 
 
 def box_corners(extent: Sequence[float]) -> np.ndarray:
-    """The 8 corners [8, 3] of an origin-centred box with side lengths `extent` (3,), in file order."""
-    ex, ey, ez = np.asarray(extent, np.float64) / 2.0
-    signs = np.array(
-        [[-1, -1, -1], [1, -1, -1], [1, -1, 1], [-1, -1, 1], [-1, 1, -1], [1, 1, -1], [1, 1, 1], [-1, 1, 1]]
-    )
-    return signs * np.array([ex, ey, ez])
+    """The 8 corners [8, 3] of an origin-centred box with side lengths `extent` (3,), in file order
+    (`data.arkit.box_corners_from_extents`)."""
+    from onepose_jax.data.arkit import box_corners_from_extents
+
+    return box_corners_from_extents(extent)
 
 
 def to_rgb(image: np.ndarray) -> np.ndarray:

@@ -17,75 +17,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from onepose_jax.eval.sift import sift_sfm
 from onepose_jax.ops.files import atomic_write_text, read_ply_points, write_ply
-from onepose_jax.sfm.reconstruct import ReconstructConfig, read_capture, reconstruct
-
-
-def sift_features(images: np.ndarray, max_features: int = 4000) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """OpenCV SIFT keypoints [K_i, 2] (pixel centres) and descriptors [K_i, 128] float32 of images in [0, 1]."""
-    import cv2
-
-    sift = cv2.SIFT_create(nfeatures=max_features)
-    kps, descs = [], []
-    for img in images:
-        k, d = sift.detectAndCompute((np.clip(img, 0, 1) * 255).astype(np.uint8), None)
-        kps.append(np.array([p.pt for p in k], np.float64).reshape(-1, 2))
-        descs.append(np.zeros((0, 128), np.float32) if d is None else d)
-    return kps, descs
-
-
-def ratio_matches(desc0: np.ndarray, desc1: np.ndarray, ratio: float = 0.8, mutual: bool = True) -> np.ndarray:
-    """Index matches [M, 2] of desc0 rows to desc1 rows: nearest neighbour under the ratio test (and, with
-    `mutual`, also each other's nearest neighbour)."""
-    import cv2
-
-    if len(desc0) < 1 or len(desc1) < 2:
-        return np.zeros((0, 2), np.int64)
-    bf = cv2.BFMatcher(cv2.NORM_L2)
-    fwd = bf.knnMatch(np.ascontiguousarray(desc0, np.float32), np.ascontiguousarray(desc1, np.float32), k=2)
-    keep = [(m[0].queryIdx, m[0].trainIdx) for m in fwd if len(m) == 2 and m[0].distance < ratio * m[1].distance]
-    if mutual and keep:
-        bwd = {m[0].queryIdx: m[0].trainIdx for m in bf.knnMatch(np.ascontiguousarray(desc1, np.float32),
-                                                                 np.ascontiguousarray(desc0, np.float32), k=1)}
-        keep = [(i, j) for i, j in keep if bwd.get(j) == i]
-    return np.asarray(keep, np.int64).reshape(-1, 2)
-
-
-def sift_matches(images: np.ndarray, pairs: np.ndarray, ratio: float = 0.8, max_features: int = 4000):
-    """SIFT keypoints [K_i, 2] per image (OpenCV pixel centres), descriptors [K_i, 128], and ratio-test,
-    mutually consistent index matches [M_p, 2] per pair."""
-    kps, descs = sift_features(images, max_features)
-    out = [ratio_matches(descs[i], descs[j], ratio) if len(descs[i]) >= 2 else np.zeros((0, 2), np.int64)
-           for i, j in np.asarray(pairs).tolist()]
-    return kps, descs, out
-
-
-def sift_sfm(obj_dir: str | Path, work: str | Path, config: ReconstructConfig) -> dict[str, Any]:
-    """The keypoint baseline: its cloud [P, 3] after the same post-processing as ours, each point's mean SIFT
-    descriptor [P, 128] over its observations, and counts."""
-    from onepose_jax.sfm.pairs import covis_from_pose
-    from onepose_jax.sfm.reconstruct import _postprocess
-    from onepose_jax.sfm.triangulate import triangulate
-
-    cap = read_capture(obj_dir, config)
-    pairs = covis_from_pose(cap.T_cam_obj, cap.sequence, config.covis_num, config.min_rotation,
-                            every_neighbour=config.every_neighbour)
-    kps, descs, matches = sift_matches(cap.images, pairs)
-    # SIFT positions are OpenCV pixel centres; `triangulate` adds COLMAP's +0.5, as for the grid points
-    tri = triangulate(Path(work), list(cap.names), cap.K, cap.T_cam_obj, (cap.images.shape[2], cap.images.shape[1]),
-                      kps, pairs, matches, verification=config.verification)
-    report: dict[str, Any] = {"matches": int(sum(len(m) for m in matches)), "triangulated": int(len(tri.points))}
-    if len(tri.points) == 0:
-        return {"points": np.zeros((0, 3)), "descriptors": np.zeros((0, 128), np.float32), **report}
-    pts, obs_point, obs_image, rows = _postprocess(tri.points, tri.obs_point, tri.obs_image, cap.box, config,
-                                                   report, "sift")
-    # each point's descriptor: the mean of its observations' SIFT descriptors (the OnePose-style 2D-3D baseline)
-    obs_desc = np.stack([descs[i][k] for i, k in zip(obs_image, tri.obs_kp[rows], strict=True)]) if len(rows) else \
-        np.zeros((0, 128), np.float32)
-    sums = np.zeros((len(pts), 128))
-    np.add.at(sums, obs_point, obs_desc)
-    mean = (sums / np.maximum(np.bincount(obs_point, minlength=len(pts)), 1)[:, None]).astype(np.float32)
-    return {"points": pts, "descriptors": mean, **report}
+from onepose_jax.sfm.reconstruct import ReconstructConfig, reconstruct
 
 
 def cloud_picture(path: Path, mesh, clouds: dict[str, np.ndarray], title: str = "", max_mm: float = 5.0) -> None:

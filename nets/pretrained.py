@@ -16,8 +16,8 @@ WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
 #: name -> sha256 of the shipped model folder
 SHIPPED: dict[str, str] = {
-    "loftr_sfm_tiny": "8dd353c6aea919edbbeb4996974d3a247b4118fd9d0e0e1207380e1b23a36ab8",  # 3100 + 3600 updates, see README
-    "matcher_tiny": "023f43895652ba74b3e6577e533f279787542438c204d39df2ca9a16341e4a88",  # 600 + 1300 + 2000 + 1500 + 2500 updates, see README
+    "loftr_sfm_tiny": "1096572000ac03790fed844c40173e98c616fb5f66b3412533fcacf78a07ec4f",  # 3100 + 3600 updates at 192 px, see README
+    "matcher_tiny": "7568b45b22c1a084f40b8b1d04d1bb95644b58a75754bc0e12e7c65f1965dd10",  # 600 + 1300 + 2000 + 1500 + 2500 updates at 256 px, see README
 }
 
 
@@ -49,31 +49,63 @@ def load_shipped(name: str, *, verify: bool = True) -> tuple[Any, Any]:
     return load_model(path, expected_sha256=SHIPPED[name] if verify else None)
 
 
+#: the network classes of `load_network`'s kinds, by module path (imported when loading)
+KINDS = {"loftr": ("onepose_jax.nets.loftr", "LoFTR", "loftr_sfm_tiny"),
+         "matcher": ("onepose_jax.nets.matcher", "OnePosePlusMatcher", "matcher_tiny")}
+
+
+def load_network(kind: str, weights: str | Path | None = None, *, name: str | None = None,
+                 verify: bool = True) -> tuple[Any, Any]:
+    """The one loader of our networks: (model in eval mode, its config) of `kind` ("loftr": the 2D-2D LoFTR of
+    the SfM, detection and evaluation; "matcher": the OnePose++ 2D-3D matcher) from a checkpoint folder
+    `weights` (`onepose convert`, `onepose train export`), or the shipped weights `name` (default: the kind's
+    shipped TINY network, checksum-verified unless `verify=False`) where `weights` is None. ValueError where
+    the folder holds another network."""
+    import importlib
+
+    from onepose_jax.nets.checkpoint import load_model
+
+    if kind not in KINDS:
+        raise ValueError(f"unknown network kind {kind!r}; use one of {sorted(KINDS)}")
+    module, cls_name, default = KINDS[kind]
+    if weights is None:
+        model, config = load_shipped(name or default, verify=verify)
+        where = f"shipped weights {name or default!r}"
+    else:
+        model, config = load_model(weights)
+        where = str(weights)
+    cls = getattr(importlib.import_module(module), cls_name)
+    if not isinstance(model, cls):
+        raise ValueError(f"{where}: holds a {type(model).__name__}, not a {cls_name}")
+    model.eval()
+    return model, config
+
+
+def trained_side(weights: str | Path | None = None, kind: str = "matcher") -> int | None:
+    """The side of the square crops a checkpoint was trained at (its metadata's "side", written by `onepose
+    train export`), or of the kind's shipped weights where `weights` is None; None where it is not recorded
+    (a converted official checkpoint). `onepose reconstruct` builds object models at the matcher's side."""
+    from onepose_jax.nets.checkpoint import read_manifest
+
+    path = weights_path(KINDS[kind][2]) if weights is None else Path(weights)
+    side = read_manifest(path).get("metadata", {}).get("side")
+    return None if side is None else int(side)
+
+
 def load_loftr(name: str = "loftr_sfm_tiny", *, verify: bool = True) -> tuple[Any, Any]:
-    """Our shipped 2D-2D LoFTR: (`nets.loftr.LoFTR` in eval mode, its `LoFTRConfig`).
+    """Our shipped 2D-2D LoFTR: (`nets.loftr.LoFTR` in eval mode, its `LoFTRConfig`), `load_network("loftr")`.
 
     The default for everything that needs a LoFTR when no converted official checkpoint is given (SfM
     matching and refinement, the matcher's point features, match-quality evaluation).
     """
-    from onepose_jax.nets.loftr import LoFTR
-
-    model, config = load_shipped(name, verify=verify)
-    if not isinstance(model, LoFTR):
-        raise TypeError(f"shipped weights {name!r} hold a {type(model).__name__}, not a LoFTR")
-    model.eval()
-    return model, config
+    return load_network("loftr", name=name, verify=verify)
 
 
 def load_matcher(name: str = "matcher_tiny", *, verify: bool = True) -> tuple[Any, Any]:
-    """Our shipped 2D-3D OnePose++ matcher: (`nets.matcher.OnePosePlusMatcher` in eval mode, its `MatcherConfig`).
+    """Our shipped 2D-3D OnePose++ matcher: (`nets.matcher.OnePosePlusMatcher` in eval mode, its
+    `MatcherConfig`), `load_network("matcher")`.
 
     The default wherever the 2D-3D matcher runs when no converted official checkpoint is given. Its object
     models need point features from the shipped `loftr_sfm_tiny` (the backbone it was trained with).
     """
-    from onepose_jax.nets.matcher import OnePosePlusMatcher
-
-    model, config = load_shipped(name, verify=verify)
-    if not isinstance(model, OnePosePlusMatcher):
-        raise TypeError(f"shipped weights {name!r} hold a {type(model).__name__}, not a OnePose++ matcher")
-    model.eval()
-    return model, config
+    return load_network("matcher", name=name, verify=verify)

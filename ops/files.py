@@ -169,11 +169,12 @@ def require_at_least(config: Any, minimum: int, *names: str) -> None:
 
 
 def require_image_side(config: Any, name: str = "size", stride: int = 8) -> None:
-    """ValueError unless `config.<name>` is a multiple of `stride` and at least two strides (one coarse cell
-    pair), the side every network config and image-pair config needs."""
-    side = getattr(config, name)
-    if side % stride or side < 2 * stride:
-        raise ValueError(f"{type(config).__name__}.{name} must be a multiple of {stride} >= {2 * stride}, got {side}")
+    """ValueError unless `config.<name>` is a side the networks take (`ops.side.check_side`) of at least two
+    strides (one coarse cell pair): the rule of the training and image-pair configs, whose crops may be smaller
+    than the pose side's minimum."""
+    from onepose_jax.ops.side import check_side
+
+    check_side(getattr(config, name), f"{type(config).__name__}.{name}", minimum=2 * stride)
 
 
 def save_config(path: str | os.PathLike, config: Any) -> None:

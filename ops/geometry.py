@@ -522,3 +522,24 @@ def matrix_to_quat_wxyz(R: Float[AnyArray, "*b 3 3"]) -> Float[AnyArray, "*b 4"]
     )
     q = xp.take_along_axis(cands, k[..., None, None], axis=-2)[..., 0, :]
     return xp.where(q[..., :1] < 0, -q, q)
+
+
+def relative_rotation_deg(T_cam_obj: Float[np.ndarray, "N 4 4"]) -> Float[np.ndarray, "N N"]:
+    """Relative rotation angle in degrees between every two poses `[N, N]` (symmetric, zero diagonal)."""
+    T = np.asarray(T_cam_obj, np.float64)
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise ValueError(f"T_cam_obj must be poses [N, 4, 4], got shape {T.shape}")
+    return rotation_error_deg(T[:, None, :3, :3], T[None, :, :3, :3])
+
+
+def pairs_by_rotation(T_cam_obj: Float[np.ndarray, "N 4 4"], min_deg: float, max_deg: float
+                      ) -> Int[np.ndarray, "P 2"]:
+    """Ordered frame pairs `(i, j)`, `i != j`, whose relative rotation lies in `[min_deg, max_deg]`, `[P, 2]`
+    in row-major order of `(i, j)` (both directions of a pair are listed)."""
+    if not 0 <= min_deg <= max_deg <= 180:
+        raise ValueError(f"need 0 <= min_deg <= max_deg <= 180, got {min_deg}, {max_deg}")
+    ang = relative_rotation_deg(T_cam_obj)
+    ok = (ang >= min_deg) & (ang <= max_deg)
+    np.fill_diagonal(ok, False)
+    i, j = np.nonzero(ok)
+    return np.stack([i, j], 1).astype(np.int64)

@@ -4,9 +4,9 @@
 from onepose_jax.ops._exports import lazy_exports
 
 __all__, __getattr__, __dir__ = lazy_exports(__name__, {
-    "object_model": ("ObjectModel", "ObjectModelError"),
+    "object_model": ("ObjectModel", "ObjectModelError", "capture_fingerprint", "reference_capture"),
     "gt_model": ("GroundTruthModelConfig", "ground_truth_model"),
-    "pairs": ("pairs_by_rotation", "covis_from_pose"),
+    "pairs": ("covis_from_pose",),
     "reconstruct": ("ReconstructConfig", "ReconstructionError", "reconstruct", "read_capture"),
     "keypoints": ("group_keypoints",),
     "triangulate": ("Triangulated", "triangulate"),

@@ -15,9 +15,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 from flax import nnx
+from onepose_jax.data.crop import unresize_pixels
 from onepose_jax.data.onepose import read_box
 from onepose_jax.data.views import RenderedViews
-from onepose_jax.ops.files import require_at_least, require_image_side
+from onepose_jax.ops.files import encode_config, require_at_least, require_image_side
 from onepose_jax.ops.geometry import backproject, invert, points_visible, transform_points
 from onepose_jax.sfm.features import average_features, backbone_maps
 from onepose_jax.sfm.filters import inside_box
@@ -84,11 +85,11 @@ def ground_truth_model(views: RenderedViews, loftr: nnx.Module,
     keep = count > 0
     new_index = np.cumsum(keep) - 1
     rows = keep[obs_point]
-    # observations in `color/` crop pixels: the view is the crop resized by r, x_view = r x + (r - 1) / 2
+    # observations in `color/` crop pixels: the view is the crop resized by r (`data.crop.resize_map`)
     r = np.array([v["K"][0, 0] / seq.K_crop[i][0, 0] for v, i in zip(refs, frames, strict=True)])[obs_frame[rows]]
-    xy_crop = (obs_xy[rows] - ((r - 1) / 2)[:, None]) / r[:, None]
+    xy_crop = unresize_pixels(obs_xy[rows], r)
     names = [f"{seq.path.name}/color/{seq.names[i]}.png" for i in frames]
-    prov = {"builder": "ground-truth-depth", "capture": str(seq.path.parent), "config": asdict(cfg),
-            **(provenance or {})}
+    prov = {"builder": "ground-truth-depth", "capture": str(seq.path.parent.resolve()), "side": int(cfg.size),
+            "backbone": encode_config(loftr.config.backbone), "config": asdict(cfg), **(provenance or {})}
     return ObjectModel.from_observations(X[keep], desc_c[keep], desc_f[keep], new_index[obs_point[rows]],
                                          obs_frame[rows], xy_crop, frames=names, provenance=prov)

@@ -13,7 +13,16 @@ which capture, with which weights and config), so a result can always be traced 
     obs_xy       [M, 2]  float32  pixel (x, y) of each observation in that image (OpenCV centres)
     frames       M_f strings      the reference images, relative to the capture (`<sequence>/color/<name>.png`)
     provenance   dict             JSON-ready: "builder" ("ground-truth-depth", "sfm", "reference-import"),
-                                  "capture", "weights_sha256", "config", ... (free-form beyond "builder")
+                                  "side" (the side of the square reference views the features were
+                                  computed at: queries are matched at this side), "backbone" (the config of
+                                  the backbone that computed them), "capture" (its absolute path) and
+                                  "capture_sha256" (`capture_fingerprint` of the reference images), "weights",
+                                  "config", ... (free-form beyond these)
+
+`side` reads the side back (for models written before it was recorded: the SfM's `image_size` or the
+ground-truth model's `size`, where the config holds one). `reference_capture` gives the capture a model was
+built from, checked to hold the same reference images, for the consumers that read it again (detection's
+reference views, the SIFT baseline).
 
 On disk (`save`, `load`) a model is a folder holding `object_model.json` (format, counts, frames, provenance)
 and `object_model.npz` (the arrays), both written atomically; `load` checks the format version and every
@@ -66,6 +75,17 @@ class ObjectModel:
     @property
     def num_points(self) -> int:
         return int(self.points.shape[0])
+
+    @property
+    def side(self) -> int | None:
+        """The side of the square reference views the point features were computed at (queries are matched
+        at this side), or None where the provenance does not record it."""
+        prov = self.provenance
+        if prov.get("side") is not None:
+            return int(prov["side"])
+        cfg = prov.get("config") or {}
+        legacy = cfg.get("image_size") if prov.get("builder") == "sfm" else cfg.get("size")
+        return None if legacy is None else int(legacy)
 
     @property
     def track_lengths(self) -> Int[np.ndarray, " N"]:
@@ -200,3 +220,43 @@ def _validate(m: ObjectModel, where: str) -> None:
     put(m, "frames", tuple(str(f) for f in m.frames))
     if not isinstance(m.provenance, dict):
         raise ObjectModelError(f"{where}: provenance must be a dict, got {type(m.provenance).__name__}")
+
+
+def capture_fingerprint(capture: str | Path, frames: Sequence[str]) -> str:
+    """sha256 over the reference images `frames` (paths relative to the capture folder, as `ObjectModel.frames`):
+    each one's name and bytes. Two captures that share a path but not their images differ here."""
+    import hashlib
+
+    capture = Path(capture)
+    digest = hashlib.sha256()
+    for name in frames:
+        file = capture / name
+        try:
+            data = file.read_bytes()
+        except OSError as err:
+            raise ObjectModelError(f"{file}: reference image of the object model cannot be read ({err.strerror})") \
+                from None
+        digest.update(name.encode() + b"\0" + hashlib.sha256(data).hexdigest().encode() + b"\n")
+    return digest.hexdigest()
+
+
+def reference_capture(model: ObjectModel, capture: str | Path | None = None, what: str = "this") -> Path:
+    """The capture folder `model` was built from: `capture` where given (the user names it), else the absolute
+    path its provenance records. Either way it must hold the model's reference images as they were
+    (`capture_fingerprint` against provenance's "capture_sha256", where recorded); ObjectModelError otherwise,
+    saying what needs it (`what`) and how to name the capture."""
+    prov = model.provenance
+    if capture is None:
+        if not prov.get("capture"):
+            raise ObjectModelError(f"{what} needs the capture the object model was built from, and its provenance "
+                                   "names none; name the capture folder (--capture)")
+        capture = Path(prov["capture"])
+    capture = Path(capture)
+    if not capture.is_dir():
+        raise ObjectModelError(f"{capture}: the object model's capture is not there ({what} reads its reference "
+                               "images); name the capture folder (--capture)")
+    want = prov.get("capture_sha256")
+    if want and model.frames and capture_fingerprint(capture, model.frames) != want:
+        raise ObjectModelError(f"{capture}: not the capture this object model was built from (its reference images "
+                               f"differ); {what} needs that capture: name it with --capture")
+    return capture

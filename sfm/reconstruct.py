@@ -32,6 +32,7 @@ from typing import Any, Literal
 
 import numpy as np
 from onepose_jax.ops.files import atomic_write_bytes, atomic_write_text, write_ply
+from onepose_jax.ops.side import check_side
 from onepose_jax.sfm.depth_solve import DepthSolveConfig
 
 
@@ -46,9 +47,10 @@ class ReconstructConfig:
     (SPEC 2.1); every_neighbour: the k nearest valid images as pairs instead of the reference's unsorted
     partition (for short captures); coarse_thr: LoFTR's coarse threshold (None: the checkpoint's); verification:
     'colmap' (the reference's RANSAC) or 'known-poses'; refine: run the fine stage and depth solve;
-    box_filter / max_points / merge_dist: the post-processing (SPEC 2.5); image_size: resize the square
-    `color/` crops to this side before matching (None: as they are; the model's observations stay in `color/`
-    pixels)."""
+    box_filter / max_points / merge_dist: the post-processing (SPEC 2.5); side: resize the square `color/`
+    crops to this side before matching (None: as they are). The model records the side its features were
+    computed at (`ObjectModel.side`), and queries are matched at that side; its observations stay in `color/`
+    pixels."""
 
     sequences: tuple[int, ...] = (0,)
     down_ratio: int = 5
@@ -62,11 +64,11 @@ class ReconstructConfig:
     box_filter: bool = True
     max_points: int = 15000
     merge_dist: float = 1e-3
-    image_size: int | None = None
+    side: int | None = None
 
     def __post_init__(self) -> None:
-        if self.image_size is not None and (self.image_size < 64 or self.image_size % 8):
-            raise ValueError(f"image_size must be a multiple of 8 and >= 64, got {self.image_size}")
+        if self.side is not None:
+            check_side(self.side)
         if self.down_ratio < 1:
             raise ValueError(f"down_ratio must be >= 1, got {self.down_ratio}")
         if not self.sequences:
@@ -95,6 +97,7 @@ class Capture:
 
 def read_capture(obj_dir: str | Path, config: ReconstructConfig) -> Capture:
     import cv2
+    from onepose_jax.data.crop import resize_square
     from onepose_jax.data.onepose import CaptureError, read_object, read_sequence
 
     obj = read_object(obj_dir)
@@ -115,13 +118,12 @@ def read_capture(obj_dir: str | Path, config: ReconstructConfig) -> Capture:
             if img.shape[0] % 8 or img.shape[1] % 8:
                 raise CaptureError(f"{seq.image_paths[k]}: image sides must be multiples of 8, got {img.shape}")
             K = seq.K_crop[k]
-            if config.image_size is not None and config.image_size != img.shape[0]:
+            if config.side is not None and config.side != img.shape[0]:
                 if img.shape[0] != img.shape[1]:
-                    raise CaptureError(f"{seq.image_paths[k]}: --image-size needs square crops, got {img.shape}")
-                r = config.image_size / img.shape[0]
-                img = cv2.resize(img, (config.image_size,) * 2, interpolation=cv2.INTER_AREA if r < 1 else
-                                 cv2.INTER_LINEAR)
-                K = np.array([[r, 0, (r - 1) / 2], [0, r, (r - 1) / 2], [0, 0, 1.0]]) @ K  # pixel centres
+                    raise CaptureError(f"{seq.image_paths[k]}: a side to resize to needs square crops, got "
+                                       f"{img.shape}")
+                img, A = resize_square(img, config.side)
+                K = A @ K  # pixel centres
             names.append(seq.image_paths[k].relative_to(obj.path).as_posix())  # <sequence>/color/<file>
             images.append(img)
             Ks.append(K)
@@ -284,9 +286,11 @@ def reconstruct(obj_dir: str | Path, out: str | Path, loftr, config: Reconstruct
                 weights_id: str = "", force: bool = False, progress: bool = True):
     """Reconstruct the object of `obj_dir` into `out`; returns (ObjectModel, report dict). See the module
     docstring for the stages and files."""
+    from onepose_jax.data.crop import unresize_pixels
+    from onepose_jax.ops.files import encode_config
     from onepose_jax.sfm.features import average_features, backbone_maps
     from onepose_jax.sfm.keypoints import group_keypoints
-    from onepose_jax.sfm.object_model import ObjectModel
+    from onepose_jax.sfm.object_model import ObjectModel, capture_fingerprint
     from onepose_jax.sfm.pairs import covis_from_pose
     from onepose_jax.sfm.refine import (
         fine_match_tracks,
@@ -386,9 +390,11 @@ def reconstruct(obj_dir: str | Path, out: str | Path, loftr, config: Reconstruct
     obs_xy = reproject_observations(final, cap.K, cap.T_cam_obj, obs_point, obs_image)
     desc_c, desc_f, _ = average_features(*maps(), obs_point, obs_image, obs_xy, len(final),
                                          tuple(cap.images.shape[1:3]))
-    provenance = {"builder": "sfm", "capture": str(cap.path), "weights": weights_id, "config": asdict(config),
+    provenance = {"builder": "sfm", "capture": str(cap.path.resolve()),
+                  "capture_sha256": capture_fingerprint(cap.path, cap.names), "side": int(cap.images.shape[1]),
+                  "backbone": encode_config(loftr.config.backbone), "weights": weights_id, "config": asdict(config),
                   "frames": list(cap.names)}
-    xy_files = (obs_xy - (cap.scale - 1) / 2) / cap.scale  # observations in `color/` pixels
+    xy_files = unresize_pixels(obs_xy, cap.scale)  # observations in `color/` pixels
     model = ObjectModel.from_observations(final, desc_c, desc_f, obs_point, obs_image, xy_files, frames=cap.names,
                                           provenance=provenance)
     model.save(out / "object_model", overwrite=True)

@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-PACKAGES = ("ops", "nets", "data", "sfm", "eval", "train")
+PACKAGES = ("ops", "nets", "data", "sfm", "pose", "eval", "bench", "train")
 
 
 @pytest.mark.parametrize("package", PACKAGES)

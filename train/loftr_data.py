@@ -1,7 +1,7 @@
-"""Training data of the 2D-2D LoFTR matcher: `eval.view_pairs.ViewPairs` with photometric augmentation, as the
+"""Training data of the 2D-2D LoFTR matcher: `data.view_pairs.ViewPairs` with photometric augmentation, as the
 trainer's DataSource.
 
-Pairs are `data.pair.Pair` values (rendered view pairs and homography-warped photographs, `eval/view_pairs.py`);
+Pairs are `data.pair.Pair` values (rendered view pairs and homography-warped photographs, `data/view_pairs.py`);
 a batch is a dict of `BATCH_KEYS` arrays with leading axis B, so
 `train.supervision.coarse_supervision` computes the GT of every kind of pair unchanged. Each batch is a pure
 function of (source seed, run seed, step), so a resumed run continues with identical data.
@@ -13,7 +13,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
-from onepose_jax.eval.view_pairs import PairConfig, ViewPairs
+from onepose_jax.data.view_pairs import PairConfig, ViewPairs
 from onepose_jax.train.augment import DEFAULT as DEFAULT_AUGMENT
 from onepose_jax.train.augment import AugmentConfig, augment_pair
 from onepose_jax.train.loop import step_indices

@@ -139,7 +139,7 @@ def make_loftr_loss(config: LoftrTaskConfig):
 
 def make_loftr_data(config: LoftrTaskConfig):
     """The training DataSource: `train.loftr_data.LoftrPairs` over `config.captures` at `config.size`."""
-    from onepose_jax.eval.view_pairs import PairConfig
+    from onepose_jax.data.view_pairs import PairConfig
     from onepose_jax.train.augment import DEFAULT as DEFAULT_AUGMENT
     from onepose_jax.train.loftr_data import LoftrPairs
 
@@ -168,7 +168,8 @@ def validation_pairs(config: LoftrTaskConfig) -> dict[str, list[Pair]]:
 def make_loftr_validate(config: LoftrTaskConfig, pair_sets: dict[str, list[Pair]] | None = None):
     """`validate(model, step) -> {metric: float}`: match quality (precision at 3 px, matches and correct
     matches per pair, pose AUC on rendered pairs) of each held-out set, keys `<set>_<figure>`."""
-    from onepose_jax.eval.match_quality import evaluate_matchers, loftr_matcher
+    from onepose_jax.eval.match_quality import evaluate_matchers
+    from onepose_jax.pose.matchers import loftr_matcher
 
     sets = validation_pairs(config) if pair_sets is None else pair_sets
 

@@ -140,13 +140,9 @@ def load_feature_loftr(name: str, preset: str = "loftr_sfm_tiny", seed: int = 0)
         from onepose_jax.nets.loftr import LoFTR
 
         return LoFTR(configs.preset(preset, configs.LoFTRConfig), rngs=nnx.Rngs(seed))
-    if Path(name).is_dir():
-        from onepose_jax.nets.checkpoint import load_model
+    from onepose_jax.nets.pretrained import load_network
 
-        return load_model(name)[0]
-    from onepose_jax.nets.pretrained import load_loftr
-
-    return load_loftr(name)[0]
+    return load_network("loftr", name)[0] if Path(name).is_dir() else load_network("loftr", name=name)[0]
 
 
 def init_backbone_from(matcher: nnx.Module, loftr: nnx.Module) -> None:
@@ -366,7 +362,8 @@ def make_matcher_validate(config: MatcherTaskConfig, loftr: nnx.Module, objects:
     """`validate(model, step) -> {metric: float}`: 2D-3D match quality on the held-out objects' test frames
     (`eval.match_2d3d`): `val_precision`, `val_matches_per_frame`, `val_correct_per_frame` over all objects
     and `val_correct_per_frame/<object>` each."""
-    from onepose_jax.eval.match_2d3d import match_quality_2d3d, matcher_2d3d
+    from onepose_jax.eval.match_2d3d import match_quality_2d3d
+    from onepose_jax.pose.matchers import matcher_2d3d
 
     objs = validation_objects(config, loftr) if objects is None else objects
     if not objs:

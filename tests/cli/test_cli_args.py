@@ -45,49 +45,52 @@ def test_reconstruct_flags():
     assert a == reconstruct.ReconstructArgs(capture=Path("CAP"), out=Path("M"), sequences=(0, 1), weights=Path("W"),
                                             down_ratio=2, covis_num=6, every_neighbour=True,
                                             verification="known-poses", no_refine=True, force=True, no_progress=True)
-    assert reconstruct.parse_args("CAP --image-size 256".split()).image_size == 256
+    assert reconstruct.parse_args("CAP --side 256".split()).side == 256
+    assert reconstruct.parse_args("CAP --image-size 192".split()).side == 192  # the old name, an alias
+    assert reconstruct.parse_args("CAP --matcher-weights W".split()).matcher_weights == Path("W")
     d = reconstruct.parse_args(["CAP"])
     assert d.sequences == (0,) and d.down_ratio == 5 and d.covis_num == 10 and d.verification == "colmap"
-    assert d.image_size is None
+    assert d.side is None and d.matcher_weights is None  # None: the matcher's trained side
 
 
 def test_estimate_flags():
     from onepose_jax.cli import estimate
 
-    a = estimate.parse_args("M S1 S2 --out O --weights W --baseline sift --size 128 --thr 0.2 --pnp-threshold 8 "
-                            "--no-refine --batch 8 --no-pictures".split())
+    a = estimate.parse_args("M S1 S2 --out O --weights W --baseline sift --side 128 --thr 0.2 --pnp-threshold 8 "
+                            "--no-refine --batch 8 --no-pictures --capture C".split())
     assert a == estimate.EstimateArgs(model=Path("M"), sequences=(Path("S1"), Path("S2")), out=Path("O"),
-                                      weights=Path("W"), baseline="sift", size=128, thr=0.2, pnp_threshold=8.0,
-                                      no_refine=True, batch=8, no_pictures=True)
+                                      weights=Path("W"), baseline="sift", side=128, thr=0.2, pnp_threshold=8.0,
+                                      no_refine=True, batch=8, no_pictures=True, capture=Path("C"))
+    assert estimate.parse_args("M S --size 192".split()).side == 192  # the old name, an alias
     d = estimate.parse_args(["M", "S"])
     assert d.weights is None and d.baseline == "none" and d.pnp_threshold == 3.3 and not d.no_refine
-    assert d.batch == 4 and not d.no_pictures
+    assert d.batch == 4 and not d.no_pictures and d.side is None and d.capture is None
 
 
 def test_evaluate_matcher_flags():
     from onepose_jax.cli import evaluate_matcher
 
-    a = evaluate_matcher.parse_args("A B --models M N --weights W --out O --size 128 --frames 4 --px 2 --thr 0.3 "
+    a = evaluate_matcher.parse_args("A B --models M N --weights W --out O --side 128 --frames 4 --px 2 --thr 0.3 "
                                     "--no-sift".split())
     assert a == evaluate_matcher.EvaluateMatcherArgs(captures=(Path("A"), Path("B")), models=(Path("M"), Path("N")),
-                                                     weights=Path("W"), out=Path("O"), size=128, frames=4, px=2.0,
+                                                     weights=Path("W"), out=Path("O"), side=128, frames=4, px=2.0,
                                                      thr=0.3, no_sift=True)
 
 
 def test_evaluate_flags():
-    a = evaluate.parse_args("--captures A B --weights W --size 256 --thr 0.2 0.5 --pictures --no-sift --no-stereo "
+    a = evaluate.parse_args("--captures A B --weights W --side 256 --thr 0.2 0.5 --pictures --no-sift --no-stereo "
                             "--seed 1 --out O --rendered 3 --homography 2".split())
-    assert a == evaluate.EvaluateArgs(captures=(Path("A"), Path("B")), weights=Path("W"), size=256, rendered=3,
+    assert a == evaluate.EvaluateArgs(captures=(Path("A"), Path("B")), weights=Path("W"), side=256, rendered=3,
                                       homography=2, no_stereo=True, no_sift=True, thr=(0.2, 0.5), pictures=True,
                                       seed=1, out=Path("O"))
     d = evaluate.parse_args([])
-    assert d.captures == () and d.thr == () and d.weights is None and d.size == 192 and d.out == Path("out/evaluate")
+    assert d.captures == () and d.thr == () and d.weights is None and d.side == 192 and d.out == Path("out/evaluate")
     assert not (d.pictures or d.no_sift or d.no_stereo)
 
 
 def test_demo_flags():
-    a = demo.parse_args("--out O --object vase --size 128 --preset tiny --weights W --loftr-weights L --no-sift".split())
-    assert a == demo.DemoArgs(out=Path("O"), object="vase", size=128, preset="tiny", weights=Path("W"),
+    a = demo.parse_args("--out O --object vase --side 128 --preset tiny --weights W --loftr-weights L --no-sift".split())
+    assert a == demo.DemoArgs(out=Path("O"), object="vase", side=128, preset="tiny", weights=Path("W"),
                               loftr_weights=Path("L"), no_sift=True)
     assert demo.parse_args([]) == demo.DemoArgs()
 
@@ -95,13 +98,13 @@ def test_demo_flags():
 def test_evaluate_poses_flags():
     from onepose_jax.cli import evaluate_poses
 
-    a = evaluate_poses.parse_args("C1 C2 --out O --weights W --loftr-weights L --size 128 --crop detect --no-sift "
+    a = evaluate_poses.parse_args("C1 C2 --out O --weights W --loftr-weights L --side 128 --crop detect --no-sift "
                                   "--force".split())
     assert a == evaluate_poses.EvaluatePosesArgs(captures=(Path("C1"), Path("C2")), out=Path("O"), weights=Path("W"),
-                                                 loftr_weights=Path("L"), size=128, crop="detect", no_sift=True,
+                                                 loftr_weights=Path("L"), side=128, crop="detect", no_sift=True,
                                                  force=True)
     d = evaluate_poses.parse_args([])
-    assert d.captures == () and d.crop == "gt-box" and d.size == 256 and not d.no_sift
+    assert d.captures == () and d.crop == "gt-box" and d.side is None and not d.no_sift
 
 
 def test_bench_flags():
@@ -192,7 +195,7 @@ def _bad_inputs(tmp: Path) -> list[tuple[list[str], int, str]]:
         (["render", "--out", str(tmp / "r"), "--jobs", "0"], 2, "--jobs must be >= 1"),
         (["render", "--out", str(tmp / "r"), "--test-frames", "0"], 2, "test_frames must be >= 1"),
         (["evaluate", "--weights", "/nonexistent", "--out", str(tmp / "e")], 1, "/nonexistent: no such checkpoint"),
-        (["evaluate", "--size", "60", "--out", str(tmp / "e")], 2, "--size must be a positive multiple of 8"),
+        (["evaluate", "--size", "60", "--out", str(tmp / "e")], 2, "--side must be a multiple of 8 and >= 8"),
         (["evaluate", "--captures", str(tmp), "--out", str(tmp / "e")], 1, "no render.json"),
         (["demo", "--object", "teapot", "--out", str(tmp / "d")], 2, "not a bundled validation object"),
         (["demo", "--weights", str(tmp / "none"), "--out", str(tmp / "d")], 1, "no such checkpoint folder"),
@@ -207,12 +210,13 @@ def _bad_inputs(tmp: Path) -> list[tuple[list[str], int, str]]:
         (["reconstruct", str(tmp), "--out", str(tmp / "m"), "--weights", str(tmp / "none")], 1,
          "no box3d_corners.txt"),
         (["import-model", str(tmp), "--out", str(tmp / "m")], 1, "not a reference SfM output folder"),
-        (["evaluate-sfm", "--crop-size", "60", "--out", str(tmp / "m")], 2, "--crop-size must be"),
+        (["evaluate-sfm", "--crop-size", "60", "--out", str(tmp / "m")], 2, "--side must be"),
         (["evaluate-matcher", str(tmp), "--models", "A", "B", "--weights", str(tmp)], 2, "names 2 object models for 1"),
-        (["estimate", str(tmp), str(tmp), "--size", "100"], 2, "--size must be a multiple of 8"),
+        (["estimate", str(tmp), str(tmp), "--size", "100"], 2, "--side must be a multiple of 8"),
+        (["reconstruct", str(tmp), "--side", "100"], 2, "--side must be a multiple of 8"),
         (["estimate", str(tmp), str(tmp), "--batch", "0"], 2, "--batch must be >= 1"),
-        (["demo", "--size", "60"], 2, "--size must be a multiple of 8 and >= 64"),
-        (["evaluate-poses", "--size", "60"], 2, "--size must be a multiple of 8 and >= 64"),
+        (["demo", "--size", "60"], 2, "--side must be a multiple of 8 and >= 64"),
+        (["evaluate-poses", "--size", "60"], 2, "--side must be a multiple of 8 and >= 64"),
         (["evaluate-poses", str(tmp / "nocap")], 1, "no box3d_corners.txt"),
         (["evaluate-poses", "--weights", str(tmp / "none")], 1, "no such checkpoint folder"),
         (["demo", "--loftr-weights", str(tmp / "none")], 1, "no such checkpoint folder"),

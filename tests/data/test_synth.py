@@ -143,7 +143,7 @@ def test_bundled_set_definition():
 def test_tiny_preset_gives_training_pairs(tmp_path):
     """`render --preset tiny` is offered for quick looks and tests: its captures must train (pairs 10-40
     degrees apart in the reference sequence) and evaluate (a test sequence)."""
-    from onepose_jax.eval.view_pairs import PairConfig, ViewPairs
+    from onepose_jax.data.view_pairs import PairConfig, ViewPairs
 
     spec = next(o.spec for o in load_bundled().objects if o.spec.name == "cereal")
     out = tmp_path / "0002-cereal"

@@ -66,8 +66,7 @@ def test_sift_baseline_finds_the_points_of_its_own_features():
     the baseline matches the image back to them, each at its own keypoint (a mix-up of the match indices, of
     query and point sides, or of x and y shows as wrong matches)."""
     import cv2
-    from onepose_jax.eval.match_2d3d import sift_matcher_2d3d
-    from onepose_jax.eval.sfm_eval import sift_features
+    from onepose_jax.eval.sift import sift_features, sift_matcher_2d3d
     from skimage import data
 
     image = cv2.resize(data.astronaut()[..., 1], (256, 256)).astype(np.float32) / 255.0

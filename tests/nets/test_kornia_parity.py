@@ -42,7 +42,7 @@ def _pair(rng) -> tuple[np.ndarray, np.ndarray]:
 def _torch_model(cfg, seed: int):
     torch.manual_seed(seed)
     model = kornia_loftr.LoFTR(pretrained=None, config=cfg)
-    from onepose_jax.eval.bench_cases import randomize_norms
+    from onepose_jax.bench.cases import randomize_norms
 
     randomize_norms(model, seed + 1)  # non-trivial norms, so identity BatchNorm / LayerNorm cannot hide a bug
     with torch.no_grad():

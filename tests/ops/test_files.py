@@ -130,5 +130,5 @@ def test_field_checks_name_the_config_and_the_field():
     with pytest.raises(ValueError, match=r"Sized.steps must be >= 1, got 0"):
         require_at_least(Sized(steps=0), 1, "size", "steps")
     for bad in (60, 8):
-        with pytest.raises(ValueError, match=rf"Sized.size must be a multiple of 8 >= 16, got {bad}"):
+        with pytest.raises(ValueError, match=rf"Sized.size must be a multiple of 8 and >= 16, got {bad}"):
             require_image_side(Sized(size=bad))

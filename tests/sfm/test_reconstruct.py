@@ -16,7 +16,9 @@ from onepose_jax.cli.main import main
 from onepose_jax.data.onepose import read_box
 from onepose_jax.sfm.object_model import ObjectModel
 
-ARGS = ["--down-ratio", "1", "--covis-num", "3", "--every-neighbour", "--no-progress"]
+COMMON = ["--down-ratio", "1", "--covis-num", "3", "--every-neighbour", "--no-progress"]
+#: at the fixtures' own 128 px (the default side, the shipped matcher's 256, would resample them)
+ARGS = [*COMMON, "--side", "128"]
 
 
 @pytest.fixture(scope="module")
@@ -125,16 +127,16 @@ def test_an_imported_arkit_capture_reconstructs_onto_the_surface(small_capture, 
 
 
 def test_resized_crops_give_observations_in_the_crop_pixels(small_capture, tmp_path):
-    """--image-size matches at another side (here 1.5x); the model's observations stay in `color/` pixels:
+    """--side (here by its old name --image-size) matches at another side (here 1.5x); the model's observations stay in `color/` pixels:
     each is its point's reprojection with the crop's own intrin_ba (a missing back-mapping is off by 1.5x)."""
     from onepose_jax.data.onepose import read_object
     from onepose_jax.ops.geometry import project_points
 
     out = tmp_path / "resized"
     assert main(["reconstruct", str(small_capture), "--out", str(out), "--image-size", "192", "--no-refine",
-                 *ARGS]) == 0
+                 *COMMON]) == 0
     model = ObjectModel.load(out / "object_model")
-    assert model.num_points > 10 and model.provenance["config"]["image_size"] == 192
+    assert model.num_points > 10 and model.side == model.provenance["config"]["side"] == 192
     seq = read_object(small_capture).sequence(0)
     names = [f"{seq.path.name}/color/{n}.png" for n in seq.names]
     point = model.obs_point()
@@ -330,7 +332,7 @@ def test_2d3d_match_quality_of_a_matcher_and_sift_on_the_test_frames(small_captu
     from ..nets._load import numpy_init
 
     net = numpy_init(OnePosePlusMatcher, MATCHER_TINY, 0)
-    res = evaluate_objects([small_capture], [reconstructed / "object_model"], net, tmp_path / "sift", size=128,
+    res = evaluate_objects([small_capture], [reconstructed / "object_model"], net, tmp_path / "sift",
                            frames=2, thr=0.0)
     name = small_capture.name
     assert set(res["per_frame"]) == {"ours", "sift"} and res["sift_points"][name] >= 0

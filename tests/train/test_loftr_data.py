@@ -1,4 +1,4 @@
-"""2D-2D pairs (eval.view_pairs.ViewPairs and the trainer's LoftrPairs): determinism, batches, exact geometry
+"""2D-2D pairs (data.view_pairs.ViewPairs and the trainer's LoftrPairs): determinism, batches, exact geometry
 of rendered views and of homography pairs, held-out photographs."""
 
 import dataclasses
@@ -11,7 +11,7 @@ import pytest
 from onepose_jax.data.homography import HomographyConfig, homography_pair, homography_to_planar, photo_gray
 from onepose_jax.data.onepose import CaptureError
 from onepose_jax.data.pair import BATCH_KEYS, Pair
-from onepose_jax.eval.view_pairs import PairConfig
+from onepose_jax.data.view_pairs import PairConfig
 from onepose_jax.ops.geometry import project_points, relative_pose, rotation_error_deg, warp_with_depth
 from onepose_jax.train.augment import DEFAULT as DEFAULT_AUGMENT
 from onepose_jax.train.loftr_data import LoftrPairs

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
-from onepose_jax.eval.view_pairs import PairConfig
+from onepose_jax.data.view_pairs import PairConfig
 from onepose_jax.nets.configs import LOFTR_SFM_TINY
 from onepose_jax.nets.loftr import LoFTR
 from onepose_jax.train.config import OptimConfig, TrainConfig

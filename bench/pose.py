@@ -3,8 +3,8 @@ inputs (`onepose bench pose`, docs/benchmarks.md).
 
 The inputs are real: an object model's points and averaged features and the gt-box query crops of a sequence.
 Both sides run the same weights: our matcher's parameters (`nets.convert.to_torch_state_dict`) loaded into the
-reference `OnePosePlus_model` built at the same sizes (`eval.reference_torch.reference_matcher_config`), and
-the same N points (no padding) and coarse threshold. Per frame, interleaved run by run (`eval.bench`): the
+reference `OnePosePlus_model` built at the same sizes (`bench.reference_torch.reference_matcher_config`), and
+the same N points (no padding) and coarse threshold. Per frame, interleaved run by run (`bench.runner`): the
 matcher forward of each side (ours jitted, with K match slots sized to the reference's match count), the
 reference's PnP-RANSAC on each side's matches (`ops.pnp.ransac_pnp`: the same OpenCV call), our refinement on
 ours, the stage times of both networks and the agreement of their matches and poses.
@@ -19,8 +19,8 @@ from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
-from onepose_jax.eval.bench import BenchSettings, run_case, time_interleaved
-from onepose_jax.eval.bench_cases import MatcherCase
+from onepose_jax.bench.cases import MatcherCase
+from onepose_jax.bench.runner import BenchSettings, run_case, time_interleaved
 
 
 class PoseCase(MatcherCase):
@@ -29,8 +29,8 @@ class PoseCase(MatcherCase):
 
     def __init__(self, reference_repo, net, model, **kw):
         import torch
-        from onepose_jax.eval.bench_cases import Case
-        from onepose_jax.eval.reference_torch import load_onepose_reference, reference_matcher_config
+        from onepose_jax.bench.cases import Case
+        from onepose_jax.bench.reference_torch import load_onepose_reference, reference_matcher_config
         from onepose_jax.nets.convert import to_torch_state_dict
 
         Case.__init__(self, **kw)
@@ -65,16 +65,19 @@ class PoseCase(MatcherCase):
         self.name = f"{name} {self.hw[0]}x{self.hw[1]} N={self.n}"
 
 
-def bench_pose(reference_repo: str | Path, net, model, seq_dir: str | Path, *, frames: int = 4, size: int = 256,
+def bench_pose(reference_repo: str | Path, net, model, seq_dir: str | Path, *, frames: int = 4, side: int | None = None,
                settings: BenchSettings | None = None, log=print) -> dict[str, Any]:
-    """`frames` evenly spaced gt-box crops of `seq_dir` at `size`: each side's matcher forward and PnP per frame
+    """`frames` evenly spaced gt-box crops of `seq_dir` at the object model's side (`side`, where given, must equal it): each side's matcher forward and PnP per frame
     (module docstring); returns {"frames": [per-frame dict], "summary": medians over frames and the ratios}."""
-    from onepose_jax.eval.estimate import query_views, refine_padded
     from onepose_jax.ops.geometry import pose_errors
     from onepose_jax.ops.pnp import ransac_pnp
+    from onepose_jax.pose.estimate import refine_padded
+    from onepose_jax.pose.matchers import resolve_side
+    from onepose_jax.pose.query import query_views
 
     settings = settings or BenchSettings(repeats=3, warmup=1)
-    views = list(query_views(seq_dir, size))
+    side = resolve_side(model.side, side)
+    views = list(query_views(seq_dir, side))
     pick = np.unique(np.linspace(0, len(views) - 1, min(frames, len(views))).round().astype(int)).tolist()
     case = PoseCase(reference_repo, net, model, dtype=settings.dtype, precision=settings.precision,
                     max_matches=settings.max_matches, seed=settings.seed)
@@ -124,7 +127,7 @@ def bench_pose(reference_repo: str | Path, net, model, seq_dir: str | Path, *, f
         stages = [r["stages"][side] for r in rows if r["stages"].get(side)]
         if stages:
             summary[f"stages_{side}"] = {k: statistics.median(s[k] for s in stages) for k in stages[0]}
-    return {"frames": rows, "summary": summary, "points": case.n, "size": size}
+    return {"frames": rows, "summary": summary, "points": case.n, "side": side}
 
 
 def markdown_summary(out: dict[str, Any]) -> str:

@@ -4,7 +4,7 @@ Both sides run in one process with the same weights (a random torch init with re
 to our params by `nets.convert`), the same inputs and the same number of CPU threads, interleaved run by run so
 that load from other processes hits both alike. Per case: compile time (lower + compile), steady-state median
 of N runs after warm-up (`block_until_ready`), the torch median, the ratio, GFLOP/s against XLA's cost
-analysis and an analytic matmul/conv count (`eval.bench_flops`), stage times of both sides, and the agreement
+analysis and an analytic matmul/conv count (`bench.flops`), stage times of both sides, and the agreement
 of the outputs (conf matrix, match set, keypoints), so the timing is of equal work.
 
 Our matchers have a static number of match slots K (DESIGN convention 2) and run the fine stage on all K; the
@@ -22,8 +22,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from onepose_jax.eval import bench_flops
-from onepose_jax.eval.bench_cases import Case, loftr_case, matcher_case
+from onepose_jax.bench import flops as bench_flops
+from onepose_jax.bench.cases import Case, loftr_case, matcher_case
 
 
 @dataclass(frozen=True)
@@ -55,6 +55,16 @@ class BenchSettings:
             raise ValueError(f"models may only hold 'matcher' and 'loftr', got {bad}")
         if any(p <= 0 for p in self.points):
             raise ValueError(f"point counts must be positive, got {self.points}")
+
+
+def require_torch() -> None:
+    """ValueError (one line: an installation to fix, not a bug) where torch or kornia, the reference's side of
+    every benchmark, is not installed."""
+    try:
+        import kornia  # noqa: F401
+        import torch  # noqa: F401
+    except ImportError as err:
+        raise ValueError(f"the torch reference needs the parity extra (pip install -e '.[parity]'): {err}") from None
 
 
 def pin_threads(n: int | None) -> dict[str, Any]:

@@ -16,9 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
-from onepose_jax.eval import bench_flops
-from onepose_jax.eval.bench import BenchSettings, markdown_table, run_case
-from onepose_jax.eval.bench_cases import loftr_case, matcher_case
+from onepose_jax.bench import flops as bench_flops
+from onepose_jax.bench.cases import loftr_case, matcher_case
+from onepose_jax.bench.runner import BenchSettings, markdown_table, run_case
 from onepose_jax.nets.backbone import ResNetFPN
 from onepose_jax.nets.configs import LOFTR_OUTDOOR, MATCHER, BackboneConfig
 
@@ -59,7 +59,7 @@ def test_loftr_case_agrees_with_kornia():
 def test_matcher_case_agrees_with_reference():
     pytest.importorskip("torch")
     pytest.importorskip("einops")
-    from onepose_jax.eval.reference_torch import ONEPOSE_DEFAULT_CONFIG
+    from onepose_jax.bench.reference_torch import ONEPOSE_DEFAULT_CONFIG
 
     cfg = copy.deepcopy(ONEPOSE_DEFAULT_CONFIG)
     cfg["loftr_backbone"]["resnetfpn"].update(initial_dim=16, block_dims=[16, 24, 32])
@@ -109,7 +109,7 @@ def test_settings_reject_bad_values():
 
 
 def test_bfloat16_switch_makes_convs_and_dots_bf16():
-    from onepose_jax.eval.bench_cases import _bf16_matmuls
+    from onepose_jax.bench.cases import _bf16_matmuls
 
     model = nnx.eval_shape(lambda: ResNetFPN(BackboneConfig(initial_dim=8, block_dims=(8, 8, 8)), rngs=nnx.Rngs(0)))
     _bf16_matmuls(model)
@@ -131,7 +131,7 @@ def test_cli_refuses_bad_arguments(tmp_path, capsys):
 
 
 def test_reference_matcher_config_round_trips():
-    from onepose_jax.eval.reference_torch import reference_matcher_config
+    from onepose_jax.bench.reference_torch import reference_matcher_config
     from onepose_jax.nets.configs import MATCHER_TINY, matcher_config_from_reference
 
     for cfg in (MATCHER, MATCHER_TINY):
@@ -146,8 +146,8 @@ def test_pose_bench_runs_our_weights_in_the_reference_with_the_same_matches(tmp_
     the same PnP pose as ours on a rendered query frame and a made-up object model."""
     from types import SimpleNamespace
 
+    from onepose_jax.bench.pose import bench_pose, markdown_summary
     from onepose_jax.data.synth import PRESETS, load_bundled, render_capture
-    from onepose_jax.eval.bench_pose import bench_pose, markdown_summary
     from onepose_jax.nets.configs import MATCHER_TINY
     from onepose_jax.nets.matcher import OnePosePlusMatcher
 
@@ -178,8 +178,8 @@ def test_pose_bench_runs_our_weights_in_the_reference_with_the_same_matches(tmp_
 def test_sfm_bench_names_what_it_needs(tmp_path, capsys):
     """`onepose bench sfm` without a model folder, with a folder that is no checkout, or on a folder that is no
     reconstruction: one line each, before any work."""
+    from onepose_jax.bench.sfm import load_run
     from onepose_jax.cli.main import main
-    from onepose_jax.eval.bench_sfm import load_run
 
     assert main(["bench", "sfm", "--reference-repo", str(tmp_path)]) == 2
     assert "bench sfm needs --reference-repo and --model" in capsys.readouterr().err

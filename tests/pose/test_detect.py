@@ -1,12 +1,12 @@
-"""Finding the object without ground truth (eval.detect, `--crop detect`): the detector places a known crop in a
+"""Finding the object without ground truth (pose.detect, `--crop detect`): the detector places a known crop in a
 frame where it was pasted by a known affine map; the tracked box is the true box under the true pose; the
 detect-and-track loop reads full frames only and gives back the true poses with exact matches."""
 
 
 import numpy as np
 import pytest
-from onepose_jax.eval.detect import DetectConfig, Detector, track_box
-from onepose_jax.eval.estimate import EstimateConfig, estimate_sequence_detect
+from onepose_jax.pose.detect import DetectConfig, Detector, track_box
+from onepose_jax.pose.estimate import EstimateConfig, estimate_sequence_detect
 
 
 def _test_sequence(capture):
@@ -17,7 +17,7 @@ def _test_sequence(capture):
 
 def test_the_tracked_box_under_the_true_pose_is_the_true_box(capture):
     from onepose_jax.data.crop import box_from_corners
-    from onepose_jax.eval.detect import read_corners
+    from onepose_jax.pose.detect import read_corners
 
     seq = _test_sequence(capture)
     corners = read_corners(capture)
@@ -69,7 +69,7 @@ class _Oracle:
         self.frame, self.detected = 0, []
 
     def detect(self, frame):
-        from onepose_jax.eval.detect import Detection
+        from onepose_jax.pose.detect import Detection
 
         self.detected.append(self.frame)
         return Detection(self.box[self.frame], 0, 99, 99)
@@ -88,17 +88,17 @@ class _Oracle:
 
 @pytest.mark.parametrize("redetect", [0, 10**6])
 def test_detect_then_track_gives_the_true_poses(capture, redetect):
-    from onepose_jax.eval.detect import read_corners
+    from onepose_jax.pose.detect import read_corners
 
     seq = _test_sequence(capture)
     oracle = _Oracle(seq, read_corners(capture), 128, redetect)
     records = estimate_sequence_detect(oracle, seq.path, oracle, oracle.corners,
-                                       EstimateConfig(size=128, crop="detect"), warmup=False)
-    assert [r["status"] for r in records] == ["ok"] * 3
+                                       EstimateConfig(side=128, crop="detect"), warmup=False)
+    assert [r.status for r in records] == ["ok"] * 3
     expect = ["detect", "track", "track"] if redetect == 0 else ["detect"] * 3
-    assert [r["crop"] for r in records] == expect
+    assert [r.crop for r in records] == expect
     for r, T in zip(records, seq.T_cam_obj, strict=True):
-        np.testing.assert_allclose(r["T_cam_obj"], T, atol=1e-4)
+        np.testing.assert_allclose(r.T_cam_obj, T, atol=1e-4)
 
 
 def test_frames_where_nothing_is_found_are_recorded_and_redetected(capture):
@@ -114,9 +114,9 @@ def test_frames_where_nothing_is_found_are_recorded_and_redetected(capture):
 
     nothing = Nothing()
     records = estimate_sequence_detect(lambda image: (np.zeros((0, 3)), np.zeros((0, 2))), seq.path, nothing,
-                                       np.zeros((8, 3)), EstimateConfig(size=128, crop="detect"), warmup=False)
-    assert [r["status"] for r in records] == ["not-detected"] * 3 and nothing.calls == 3
-    assert all(r["T_cam_obj"] is None and r["box"] is None for r in records)
+                                       np.zeros((8, 3)), EstimateConfig(side=128, crop="detect"), warmup=False)
+    assert [r.status for r in records] == ["not-detected"] * 3 and nothing.calls == 3
+    assert all(r.T_cam_obj is None and r.box is None for r in records)
 
 
 def test_full_frames_need_no_pose_and_missing_ones_are_named(capture, tmp_path):

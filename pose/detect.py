@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 from jaxtyping import Float
+from onepose_jax.ops.side import check_side
 
 
 @dataclass(frozen=True)
@@ -43,8 +44,8 @@ class DetectConfig:
     def __post_init__(self) -> None:
         if self.references < 1 or self.min_inliers < 3 or self.redetect_inliers < 0:
             raise ValueError(f"need references >= 1, min_inliers >= 3, redetect_inliers >= 0, got {self}")
-        if self.query_side < 64 or self.query_side % 8 or self.reference_side < 64 or self.reference_side % 8:
-            raise ValueError(f"query_side and reference_side must be multiples of 8 and >= 64, got {self}")
+        check_side(self.query_side, "query_side")
+        check_side(self.reference_side, "reference_side")
         if not self.ransac_px > 0:
             raise ValueError(f"ransac_px must be > 0, got {self.ransac_px}")
 
@@ -79,7 +80,7 @@ class Detector:
 
     def __init__(self, loftr, reference_views: list[tuple[np.ndarray, np.ndarray]],
                  config: DetectConfig = DetectConfig()):
-        from onepose_jax.eval.match_quality import loftr_matcher
+        from onepose_jax.pose.matchers import loftr_matcher
 
         if not reference_views:
             raise ValueError("the detector needs at least one reference view")
@@ -146,24 +147,22 @@ def track_box(corners_obj: Float[np.ndarray, "8 3"], T_cam_obj: Float[np.ndarray
     return box if box[2] > box[0] and box[3] > box[1] else None
 
 
-def reference_views(model, n: int) -> list[tuple[np.ndarray, np.ndarray]]:
+def reference_views(model, n: int, capture: str | Path | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
     """`n` evenly spaced reference views of an object model, each (`color/` crop, grayscale uint8; the
     object's 3D box corners [8, 2] projected into that crop with its known pose), from the reference
-    sequence(s) the model was reconstructed from (its provenance: capture and sequences)."""
+    sequence(s) the model was reconstructed from: of `capture`, or of the capture its provenance records,
+    checked to hold the model's reference images (`sfm.object_model.reference_capture`)."""
     import cv2
     from onepose_jax.data.onepose import read_object
-
-    prov = model.provenance
-    if "capture" not in prov:
-        raise ValueError("--crop detect needs an object model whose provenance names its capture "
-                         "(`onepose reconstruct` writes it)")
     from onepose_jax.ops.geometry import project, transform_points
+    from onepose_jax.sfm.object_model import reference_capture
 
-    capture = read_object(prov["capture"])
-    box = read_corners(prov["capture"])
+    where = reference_capture(model, capture, "--crop detect")
+    capture_obj = read_object(where)
+    box = read_corners(where)
     views = []
-    for s in prov.get("config", {}).get("sequences", [0]):
-        seq = capture.sequence(int(s))
+    for s in model.provenance.get("config", {}).get("sequences", [0]):
+        seq = capture_obj.sequence(int(s))
         views += [(p, K, T) for p, K, T in zip(seq.image_paths, seq.K_crop, seq.T_cam_obj, strict=True)]
     pick = np.unique(np.linspace(0, len(views) - 1, min(n, len(views))).round().astype(int))
     out = []

@@ -1,7 +1,7 @@
 """The benchmark's cases: one network, one input size, one threshold, ours and the torch reference side by side.
 
 `matcher_case` pairs our `OnePosePlusMatcher` with the reference `OnePosePlus_model` (built from a checkout by
-`eval.reference_torch`); `loftr_case` pairs our `LoFTR` with kornia's. Both sides get one random torch init
+`bench.reference_torch`); `loftr_case` pairs our `LoFTR` with kornia's. Both sides get one random torch init
 with re-drawn BatchNorm / LayerNorm statistics (so identity norms cannot hide a mismatch), mapped to our
 params by `nets.convert.load_state_dict`, and the same inputs.
 """
@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
-from onepose_jax.eval import bench_flops
+from onepose_jax.bench import flops as bench_flops
 from onepose_jax.nets.coarse_head import confidence
 from onepose_jax.nets.configs import (
     LOFTR_OUTDOOR,
@@ -182,7 +182,7 @@ class MatcherCase(Case):
     def __init__(self, reference_repo, n_points: int, thr: str, hw=(512, 512), reference_config=None, **kw):
         super().__init__(**kw)
         import torch
-        from onepose_jax.eval.reference_torch import ONEPOSE_DEFAULT_CONFIG, load_onepose_reference
+        from onepose_jax.bench.reference_torch import ONEPOSE_DEFAULT_CONFIG, load_onepose_reference
 
         torch.manual_seed(self.seed)
         self.torch_model = load_onepose_reference(reference_repo, reference_config)
@@ -290,7 +290,7 @@ class LoFTRCase(Case):
     def __init__(self, thr: str, hw=(480, 640), sizes: dict | None = None, **kw):
         super().__init__(**kw)
         import torch
-        from onepose_jax.eval.reference_torch import kornia_loftr_config, load_kornia_loftr
+        from onepose_jax.bench.reference_torch import kornia_loftr_config, load_kornia_loftr
 
         self.thr_config = LOFTR_OUTDOOR.match_coarse.thr
         self.thr = self.thr_config if thr == "config" else float(thr)
@@ -375,5 +375,5 @@ class LoFTRCase(Case):
 
 def loftr_case(thr: str, hw=(480, 640), sizes: dict | None = None, **kw) -> LoFTRCase:
     """The LoFTR case (see `LoFTRCase`); thr "config" (0.2) or a number as a string; sizes: keyword arguments
-    of `eval.reference_torch.kornia_loftr_config` (default: the official outdoor sizes, our `LOFTR_OUTDOOR`)."""
+    of `bench.reference_torch.kornia_loftr_config` (default: the official outdoor sizes, our `LOFTR_OUTDOOR`)."""
     return LoFTRCase(thr, hw, sizes, **kw)

@@ -1,4 +1,4 @@
-"""A pose loss back-propagated into the matcher (eval.differentiable, docs/differentiable.md): the gradient
+"""A pose loss back-propagated into the matcher (pose.differentiable, docs/differentiable.md): the gradient
 reaches the fine stage and the backbone, not the parts the fine keypoints do not depend on, and one small
 gradient step lowers the pose loss (a wrong sign, a dropped path or a garbage gradient does not)."""
 
@@ -54,9 +54,9 @@ def query(tmp_path_factory):
 
 @pytest.mark.slow
 def test_a_pose_loss_trains_the_matcher(query):
-    from onepose_jax.eval.differentiable import matcher_pose_loss
     from onepose_jax.nets.configs import MATCHER_TINY
     from onepose_jax.nets.matcher import OnePosePlusMatcher
+    from onepose_jax.pose.differentiable import matcher_pose_loss
 
     from ..nets._load import numpy_init
 

@@ -3,8 +3,8 @@
 
 The inputs are a finished `onepose reconstruct` run: its capture (read again with the run's own settings) and
 its stage outputs (pairs, coarse matches, tracks, fine targets). Both sides hold the same LoFTR weights: ours
-and the reference's `LoFTR_for_OnePose_Plus` built at the same sizes (`eval.reference_torch`). Stage by stage,
-interleaved round by round (`eval.bench.time_interleaved`), each side doing the same work:
+and the reference's `LoFTR_for_OnePose_Plus` built at the same sizes (`bench.reference_torch`). Stage by stage,
+interleaved round by round (`bench.runner.time_interleaved`), each side doing the same work:
 
 - coarse: every pair's coarse-only matches. Ours: each image's backbone once (`sfm.features.backbone_maps`),
   then the pairs batched through one jitted program (`sfm.reconstruct.coarse_match_pairs`); the reference:
@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from onepose_jax.eval.bench import time_interleaved
+from onepose_jax.bench.runner import time_interleaved
 
 
 def _run_config(report: dict):
@@ -85,7 +85,7 @@ def bench_sfm(reference_repo: str | Path, loftr, model_dir: str | Path, *, captu
     import jax
     import jax.numpy as jnp
     import torch
-    from onepose_jax.eval.reference_torch import load_sfm_loftr_reference, reference_depth_optimiser
+    from onepose_jax.bench.reference_torch import load_sfm_loftr_reference, reference_depth_optimiser
     from onepose_jax.sfm.depth_solve import residuals, solve_depths
     from onepose_jax.sfm.features import backbone_maps
     from onepose_jax.sfm.reconstruct import coarse_match_pairs, split_ragged

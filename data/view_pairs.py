@@ -2,7 +2,7 @@
 
 `ViewPairs(capture_dirs, config, seed).pair(k)` is a pure function of `(seed, k)`: a `data.pair.Pair` that is
 either two views of one rendered sequence (its scene is rigid in the object frame) whose relative rotation
-lies in `[min_deg, max_deg]` (`sfm.pairs.pairs_by_rotation`), each the SfM's object-centric `color/` crop
+lies in `[min_deg, max_deg]` (`ops.geometry.pairs_by_rotation`), each the SfM's object-centric `color/` crop
 resized to S or a wider crop of the full frame around the object (`data.views`), or a square patch of a
 photograph and its warp by a random homography written as a planar scene (`data.homography`). A pair is
 redrawn until enough of it overlaps (`pair_overlap`). The evaluation pair sets (`eval.match_quality`) and the
@@ -19,8 +19,7 @@ import numpy as np
 from onepose_jax.data.homography import TRAIN_PHOTOS, HomographyConfig, homography_pair, photo_gray
 from onepose_jax.data.pair import Pair
 from onepose_jax.data.views import RenderedViews
-from onepose_jax.ops.geometry import invert, warp_with_depth
-from onepose_jax.sfm.pairs import pairs_by_rotation
+from onepose_jax.ops.geometry import invert, pairs_by_rotation, warp_with_depth
 
 
 @dataclass(frozen=True)
