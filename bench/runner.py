@@ -1,4 +1,4 @@
-"""Side-by-side speed benchmark of our jitted networks against the torch reference (DESIGN "Speed and memory").
+"""Side-by-side speed benchmark of our jitted networks against the torch reference (docs/architecture.md; docs/benchmarks.md).
 
 Both sides run in one process with the same weights (a random torch init with re-drawn norm statistics, mapped
 to our params by `nets.convert`), the same inputs and the same number of CPU threads, interleaved run by run so
@@ -7,7 +7,7 @@ of N runs after warm-up (`block_until_ready`), the torch median, the ratio, GFLO
 analysis and an analytic matmul/conv count (`bench.flops`), stage times of both sides, and the agreement
 of the outputs (conf matrix, match set, keypoints), so the timing is of equal work.
 
-Our matchers have a static number of match slots K (DESIGN convention 2) and run the fine stage on all K; the
+Our matchers have a static number of match slots K (docs/architecture.md, convention 2) and run the fine stage on all K; the
 reference runs it on its M matches. `max_matches="auto"` sizes K to the point bucket of the reference's M
 (equal work); None keeps the config's default K = min(L, S).
 """

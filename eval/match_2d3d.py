@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from jaxtyping import Float
 from onepose_jax.ops.geometry import project, transform_points
-from onepose_jax.pose.matchers import Matcher2D3D, matcher_2d3d, resolve_side
+from onepose_jax.pose.matchers import Matcher2D3D, PerImage, matcher_2d3d, resolve_side
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,7 +55,7 @@ def reprojection_errors(points_obj: Float[np.ndarray, "k 3"], pixels: Float[np.n
 WITHIN_PX = (1.0, 3.0, 8.0)
 
 
-def match_quality_2d3d(match: Matcher2D3D, queries: Sequence[Query2D3D], px: float = 3.0) -> dict[str, Any]:
+def match_quality_2d3d(match: Matcher2D3D | PerImage, queries: Sequence[Query2D3D], px: float = 3.0) -> dict[str, Any]:
     """Run `match` on every query; returns {"per_frame": [{name, matches, correct, precision, seconds, within}],
     "summary": {frames, matches, correct, precision (over all matches; 0 without any), matches_per_frame,
     correct_per_frame, seconds_per_frame, within}}. `within` breaks the errors down: per frame the number of

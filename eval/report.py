@@ -327,27 +327,3 @@ def write_report(
     write_csv(out_dir / "results.csv", frames)
     atomic_write_bytes(out_dir / "summary.txt", (format_table(s) + "\n").encode())
     return s
-
-
-def main(argv: Sequence[str] | None = None, prog: str = "python -m onepose_jax.eval.report") -> int:
-    """Print the table of a results file (`onepose report results.json|csv`)."""
-    import argparse
-
-    ref = M.REFERENCE_THRESHOLDS
-    ap = argparse.ArgumentParser(prog=prog, description=main.__doc__)
-    ap.add_argument("results", help="results.json or results.csv written by write_report")
-    ap.add_argument("--cm-degree", type=float, nargs="+", default=list(ref.cm_degree))
-    ap.add_argument("--add-fraction", type=float, default=ref.add_fraction)
-    ap.add_argument("--proj2d-px", type=float, default=ref.proj2d_px)
-    args = ap.parse_args(argv)
-    path = Path(args.results)
-    frames = read_csv(path) if path.suffix.lower() == ".csv" else read_json(path)
-    th = M.Thresholds(
-        cm_degree=tuple(args.cm_degree), add_fraction=args.add_fraction, proj2d_px=args.proj2d_px
-    )
-    print(format_table(summarize(frames, th)))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -1,6 +1,6 @@
 """Dual-softmax coarse matching head shared by LoFTR and the OnePose++ matcher (SPEC 1.7, 2.2).
 
-Fixed-size outputs: every match array has K = max_matches slots and a `valid` mask (DESIGN convention 2).
+Fixed-size outputs: every match array has K = max_matches slots and a `valid` mask (docs/architecture.md, convention 2).
 """
 
 from __future__ import annotations

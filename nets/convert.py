@@ -1,4 +1,4 @@
-"""Map a torch state_dict onto our NNX modules by the naming rule (DESIGN.md convention 4).
+"""Map a torch state_dict onto our NNX modules by the naming rule (docs/architecture.md, convention 4).
 
 The model's Param and BatchStat leaves, flattened and '.'-joined, name the torch keys after one rule:
 

@@ -1,4 +1,4 @@
-"""Point-cloud padding to size buckets, so a new object reuses a compiled matcher (DESIGN convention 2)."""
+"""Point-cloud padding to size buckets, so a new object reuses a compiled matcher (docs/architecture.md, convention 2)."""
 
 from __future__ import annotations
 

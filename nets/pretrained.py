@@ -1,4 +1,4 @@
-"""Weights shipped inside the package (DESIGN "Presets and weights"): our own TINY networks, trained on rendered data.
+"""Weights shipped inside the package (docs/architecture.md): our own TINY networks, trained on rendered data.
 
 Each entry of `SHIPPED` is a model folder `nets/weights/<name>/` written by `nets.checkpoint.save_model` (via
 `onepose train export`) and the sha256 of that folder (`nets.checkpoint.checkpoint_sha256`), recorded when it

@@ -1,7 +1,7 @@
 """The project's one geometry: SE(3), pinhole projection, the depth warp and its occlusion rule, pose errors,
 rotation parametrisations, rigidity checks; for numpy and JAX alike.
 
-Frame convention (DESIGN.md convention 7): `T_b_a` is a 4x4 matrix mapping points of frame a into frame b,
+Frame convention (docs/architecture.md, convention 7): `T_b_a` is a 4x4 matrix mapping points of frame a into frame b,
 `x_b = R x_a + t`; `T_cam_obj` maps the object frame into the camera frame (OnePose `poses_ba`). Matrices act
 on column vectors; point arrays are row-major `[..., N, 3]`; pixels are `(x, y)` with OpenCV's convention
 (integer coordinates at pixel centres). Every function broadcasts over leading batch dimensions.

@@ -157,13 +157,13 @@ def refine_pose(T0: Float[Array, "4 4"], points3d: Float[Array, "k 3"], points2d
     result code (0 = converged). Differentiable in points3d, points2d and K (implicit adjoint); T0 only sets
     the linearisation point (a converged solve does not depend on it). Runs under `jax.jit`."""
     import optimistix as optx
+    from onepose_jax.ops.solvers import least_squares_solver
 
     dtype = jnp.result_type(points3d, points2d, K, jnp.float32)
     T0 = jax.lax.stop_gradient(jnp.asarray(T0, dtype))
     points3d, points2d, K = (jnp.asarray(a, dtype) for a in (points3d, points2d, K))
     w = jnp.ones(points3d.shape[0], dtype) if inliers is None else jnp.asarray(inliers, dtype)
-    solver = (optx.LevenbergMarquardt(rtol=config.rtol, atol=config.atol) if config.solver == "lm"
-              else optx.GaussNewton(rtol=config.rtol, atol=config.atol))
+    solver = least_squares_solver(config.solver, config.rtol, config.atol)
 
     def fn(delta, args):
         return pose_residuals(delta, T0, *args)

@@ -97,11 +97,9 @@ def residuals(depth, track):
 
 
 def _solver(config: DepthSolveConfig):
-    import optimistix as optx
+    from onepose_jax.ops.solvers import least_squares_solver
 
-    if config.solver == "lm":
-        return optx.LevenbergMarquardt(rtol=config.rtol, atol=config.atol)
-    return optx.GaussNewton(rtol=config.rtol, atol=config.atol)
+    return least_squares_solver(config.solver, config.rtol, config.atol)
 
 
 def solve_depths_jax(tracks: Tracks, config: DepthSolveConfig = DepthSolveConfig()):

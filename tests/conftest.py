@@ -7,7 +7,7 @@ from pathlib import Path
 import jax
 import pytest
 
-# Parity tolerances are float32 at full precision on both sides (DESIGN.md, "Parity").
+# Parity tolerances are float32 at full precision on both sides (README, "Parity").
 jax.config.update("jax_default_matmul_precision", "highest")
 
 REPO = Path(__file__).resolve().parents[1]

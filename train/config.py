@@ -1,6 +1,6 @@
 """Frozen configs of the one trainer (optimiser, schedule, loop) and the reference's presets.
 
-Both networks train through the same `TrainConfig` (DESIGN convention 10); the presets below
+Both networks train through the same `TrainConfig` (docs/architecture.md, convention 10); the presets below
 carry the torch reference's optimisation settings (SPEC 2.0 table for LoFTR, SPEC 3 for the
 2D-3D matcher). Steps are *optimiser updates*: with gradient accumulation one step consumes
 `accum_steps` micro-batches. Every training preset by name, the CPU runs' `LOFTR_TINY_TRAIN` /

@@ -1,4 +1,4 @@
-"""The one jitted train step (DESIGN convention 10): split model, grads on params, optax update.
+"""The one jitted train step (docs/architecture.md, convention 10): split model, grads on params, optax update.
 
 The task supplies `loss_fn(model, batch, key) -> (loss, terms)`:
   model: the NNX module rebuilt by `nnx.merge` inside the jit, in the mode it was split in

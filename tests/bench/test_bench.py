@@ -1,6 +1,6 @@
 """Smoke test of the speed-benchmark harness at tiny sizes: ours and torch agree, the records are complete.
 
-No assertion on speed (DESIGN "Speed and memory": measure in benchmarks, never in timed tests). The matcher
+No assertion on speed (docs/architecture.md: measure in benchmarks, never in timed tests). The matcher
 case needs a checkout of zju3dv/OnePose_Plus_Plus (model code), found at $ONEPOSE_REFERENCE_REPO or /tmp/opp;
 it is skipped where none is present. The cases need the parity extra (torch, kornia, einops).
 """

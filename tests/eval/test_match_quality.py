@@ -17,11 +17,11 @@ from onepose_jax.eval.match_quality import (
     homography_eval_pairs,
     match_errors,
     relative_pose_error,
-    sift_matcher,
     stereo_pairs,
     summarize,
     true_positions,
 )
+from onepose_jax.eval.sift import sift_matcher
 from onepose_jax.ops.geometry import rotation_error_deg
 from onepose_jax.train.supervision import DEFAULT as SUPERVISION
 from onepose_jax.train.supervision import coarse_grid, coarse_supervision

@@ -177,6 +177,8 @@ def test_write_report_and_command_line(tmp_path, capsys):
         "summary.txt",
     ]
     assert (tmp_path / "out" / "summary.txt").read_text().strip() == R.format_table(s)
-    assert R.main([str(tmp_path / "out" / "results.csv"), "--cm-degree", "3"]) == 0
+    from onepose_jax.cli.main import main
+
+    assert main(["report", str(tmp_path / "out" / "results.csv"), "--cm-degree", "3"]) == 0
     printed = capsys.readouterr().out
     assert "3cm3deg" in printed and "1cm1deg" not in printed
