@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import re
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -40,7 +41,20 @@ def parse(cls: type[T], argv: Sequence[str], prog: str, default: Any = None) -> 
         if stop.code in (None, 0):
             sys.stderr.write(told.getvalue())
             raise
-        raise UsageError(one_line(told.getvalue(), prog) or f"bad command line (see {prog} --help)") from None
+        line = one_line(told.getvalue(), prog) or f"bad command line (see {prog} --help)"
+        refused = re.match(r"Value error\W+Error parsing [a-z][\w.]*: (.+?)(?: -{3,}.*| \(see .*|;.*)?$", line)
+        if refused:  # a config whose fields are flags refused a value: its message, with the flag's name
+            line = f"{flag_message(refused.group(1))} (see {prog} --help)"
+        raise UsageError(line) from None
+
+
+def flag_message(message: str) -> str:
+    """A config's check message ("down_ratio must be >= 1", "ReconstructConfig.side must be ...") with the field
+    named as its flag ("--down-ratio must be >= 1"), for the configs whose fields are a command's flags."""
+    match = re.match(r"(?:[A-Z]\w*\.)?([a-z][a-z0-9_]*) (must|is)\b", message)
+    if match is None:
+        return message
+    return f"--{match.group(1).replace('_', '-')}" + message[match.end(1):]
 
 
 _BOX = "│╭╮╰╯─┃━┏┓┗┛ \t"

@@ -9,12 +9,14 @@ The query crops are matched at the side the object model was built at (it record
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
 
-from onepose_jax.cli._args import UsageError, check_side, check_weights, parse
-from tyro.conf import Positional, arg
+from onepose_jax.cli._args import UsageError, check_weights, parse
+from onepose_jax.pose.estimate import EstimateConfig
+from tyro.conf import OmitArgPrefixes, Positional
 
 COMMAND = "estimate"
 HELP = "6-DoF poses of query sequences against an object model (matcher or SIFT), PnP-RANSAC, refinement"
@@ -36,25 +38,20 @@ class EstimateArgs:
     """matcher checkpoint folder (None: the shipped matcher_tiny)"""
     baseline: Literal["none", "sift"] = "none"
     """sift: also estimate with the SIFT 2D-3D baseline (a SIFT SfM of the model's own reference images)"""
-    side: Annotated[int | None, arg(aliases=("--size",))] = None
-    """side of the query crops (None: the object model's own, the side it was built at; another side is refused)"""
     thr: float | None = None
     """coarse match threshold (None: the checkpoint's)"""
+    pnp: Literal["reference", "colmap", "magsac"] = "reference"
+    """the PnP solver (`ops.pnp`): reference = the reference's EPnP-RANSAC, colmap = COLMAP's P3P LO-RANSAC with
+    refinement, magsac = OpenCV's USAC MAGSAC++ with an SQPnP refit"""
     pnp_threshold: float = 3.3
     """PnP-RANSAC reprojection threshold in pixels of the query crop (the reference's 3.3 / 8 / 5)"""
-    no_refine: bool = False
-    """keep PnP's pose (no refinement on its inliers)"""
-    crop: Literal["gt-box", "detect"] = "gt-box"
-    """gt-box: the `color/` crops of the true pose (the reference's protocol); detect: the full frames of
-    `color_full/` with `intrin/`, the object found by matching reference views with LoFTR, then tracked by the
-    previous pose (no true pose needed)"""
     loftr_weights: Path | None = None
     """LoFTR checkpoint of the detector (--crop detect; None: the shipped loftr_sfm_tiny)"""
     capture: Path | None = None
     """the capture folder the model was built from, for --crop detect and --baseline sift (None: the one its
     provenance records; either way it must hold the model's reference images unchanged)"""
-    batch: int = 4
-    """query frames per call of the matcher (padded to a power of two; the poses do not depend on it)"""
+    estimate: Annotated[EstimateConfig, OmitArgPrefixes] = EstimateConfig()
+    """the estimation settings"""
     no_pictures: bool = False
     """skip the box pictures and the success-rate curves"""
 
@@ -67,41 +64,41 @@ def run(argv: list[str]) -> int:
     args = parse_args(argv)
     if not args.sequences:
         raise UsageError("name at least one query sequence folder")
-    check_side(args.side)
-    if args.batch < 1:
-        raise UsageError(f"--batch must be >= 1, got {args.batch}")
+    est = args.estimate
+    if not args.pnp_threshold > 0:  # nan too
+        raise UsageError(f"--pnp-threshold must be > 0, got {args.pnp_threshold}")
+    if args.thr is not None and not 0 <= args.thr <= 1:
+        raise UsageError(f"--thr must be in [0, 1], got {args.thr}")
     check_weights(args.weights)
     model_dir = args.model / "object_model" if (args.model / "object_model").is_dir() else args.model
     check_weights(args.loftr_weights)
     for s in args.sequences:
-        if args.crop == "gt-box" and not (s / "color").is_dir():
+        if est.crop == "gt-box" and not (s / "color").is_dir():
             raise FileNotFoundError(f"{s}: not a sequence folder of the OnePose layout (no color/)")
-        if args.crop == "detect" and not (s / "color_full").is_dir():
+        if est.crop == "detect" and not (s / "color_full").is_dir():
             raise FileNotFoundError(f"{s}: --crop detect needs the full frames (no color_full/)")
     from onepose_jax.eval.pose_eval import estimate_methods, sequence_keys
     from onepose_jax.eval.report import format_table
     from onepose_jax.nets.pretrained import load_network
     from onepose_jax.ops.pnp import PnPConfig
-    from onepose_jax.pose.estimate import EstimateConfig
     from onepose_jax.pose.matchers import matcher_2d3d, resolve_side
     from onepose_jax.sfm.object_model import ObjectModel
 
     sequence_keys(args.sequences)  # two sequences of one key would overwrite each other: refused up front
     model = ObjectModel.load(model_dir)
     try:
-        resolve_side(model.side, args.side, "--side")
+        resolve_side(model.side, est.side, "--side")
     except ValueError as err:
         raise UsageError(str(err)) from None
-    config = EstimateConfig(side=args.side, batch=args.batch, crop=args.crop,
-                            pnp=PnPConfig(threshold_px=args.pnp_threshold), refine=not args.no_refine)
+    config = dataclasses.replace(est, pnp=PnPConfig(method=args.pnp, threshold_px=args.pnp_threshold))
     net, _ = load_network("matcher", args.weights)
-    methods = {"ours": matcher_2d3d(net, model, args.thr, max_batch=args.batch)}
+    methods = {"ours": matcher_2d3d(net, model, args.thr, max_batch=est.batch)}
     if args.baseline == "sift":
         from onepose_jax.eval.sift import sift_baseline
 
         methods["sift"] = sift_baseline(model, args.out / "sift_sfm", args.capture)
     detector = None
-    if args.crop == "detect":
+    if est.crop == "detect":
         from onepose_jax.pose.detect import DetectConfig, Detector, reference_views
 
         loftr, _ = load_network("loftr", args.loftr_weights)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
 
-from onepose_jax.cli._args import check_side, check_weights, parse
+from onepose_jax.cli._args import UsageError, check_side, check_weights, parse
 from tyro.conf import Positional, arg
 
 COMMAND = "evaluate-poses"
@@ -44,6 +44,12 @@ class EvaluatePosesArgs:
     matcher was trained at, 256 for the shipped one)"""
     crop: Literal["gt-box", "detect"] = "gt-box"
     """how the query crops are found (`onepose estimate --crop`)"""
+    pnp: Literal["reference", "colmap", "magsac"] = "reference"
+    """the PnP solver (`onepose estimate --pnp`)"""
+    pnp_threshold: float = 3.3
+    """PnP-RANSAC reprojection threshold in pixels of the query crop"""
+    no_refine: bool = False
+    """keep PnP's pose (no refinement on its inliers)"""
     no_sift: bool = False
     """skip the SIFT baseline"""
     force: bool = False
@@ -57,6 +63,8 @@ def parse_args(argv: list[str]) -> EvaluatePosesArgs:
 def run(argv: list[str]) -> int:
     args = parse_args(argv)
     check_side(args.side)
+    if not args.pnp_threshold > 0:
+        raise UsageError(f"--pnp-threshold must be > 0, got {args.pnp_threshold}")
     check_weights(args.weights)
     check_weights(args.loftr_weights)
     for c in args.captures:
@@ -67,6 +75,7 @@ def run(argv: list[str]) -> int:
     from onepose_jax.eval.report import format_table, methods_table
     from onepose_jax.nets.pretrained import load_network, trained_side
     from onepose_jax.ops.files import atomic_write_text
+    from onepose_jax.ops.pnp import PnPConfig
     from onepose_jax.pose.estimate import EstimateConfig
 
     loftr, _ = load_network("loftr", args.loftr_weights)  # before rendering: a bad checkpoint fails fast
@@ -78,10 +87,12 @@ def run(argv: list[str]) -> int:
 
         bundled = load_bundled("default")
         captures = [d for d, _ in render_objects(bundled, bundled.split("val"), args.out / "captures")]
-    result = run_pose_eval(captures, args.out, net, loftr, config=EstimateConfig(crop=args.crop),
-                           side=side,
-                           sift=not args.no_sift, force=args.force)
-    report = {"captures": [str(c) for c in captures], "crop": args.crop, "side": side,
+    config = EstimateConfig(crop=args.crop, refine=not args.no_refine,
+                            pnp=PnPConfig(method=args.pnp, threshold_px=args.pnp_threshold))
+    result = run_pose_eval(captures, args.out, net, loftr, config=config, side=side, sift=not args.no_sift,
+                           force=args.force)
+    report = {"captures": [str(c) for c in captures], "crop": args.crop, "side": side, "pnp": args.pnp,
+              "pnp_threshold": args.pnp_threshold, "refine": not args.no_refine,
               "weights": str(args.weights or "matcher_tiny (shipped)"), "points": result.points,
               "seconds": result.seconds,
               "mean_over_objects": {m: s.mean_over_objects for m, s in result.summaries.items()},

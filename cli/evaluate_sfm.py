@@ -1,7 +1,7 @@
 """`onepose evaluate-sfm`: point-cloud accuracy and completeness of our SfM (coarse, refined) and a SIFT SfM against
 the true meshes of rendered captures (docs/sfm.md).
 
-    onepose evaluate-sfm [CAPTURE ...] --out DIR [--objects NAMES] [--side 256] [--weights W]
+    onepose evaluate-sfm [CAPTURE ...] --out DIR [--objects NAMES] [--crop-size 256] [--side S] [--down-ratio 1] ... [--weights W]
 """
 
 from __future__ import annotations
@@ -11,7 +11,8 @@ from pathlib import Path
 from typing import Annotated
 
 from onepose_jax.cli._args import UsageError, check_side, check_weights, parse
-from tyro.conf import Positional, arg
+from onepose_jax.sfm.config import ReconstructConfig
+from tyro.conf import OmitArgPrefixes, Positional
 
 COMMAND = "evaluate-sfm"
 HELP = "point-cloud accuracy/completeness of our SfM (coarse, refined) and SIFT SfM against the true meshes"
@@ -28,16 +29,12 @@ class EvaluateSfmArgs:
     """output folder (models, sfm_eval.json)"""
     objects: str = "cereal,duck,toy,lamp,book,domino,stone,whitemug"
     """bundled objects to render when no captures are given (comma-separated names)"""
-    side: Annotated[int, arg(aliases=("--crop-size",))] = 256
-    """crop side of the rendered reference views, the side they are reconstructed at"""
+    crop_size: int = 256
+    """crop side of the rendered captures' views (a capture's own size; the SfM runs at it unless --side)"""
     frames: int = 16
     """reference views per object (rendered)"""
-    down_ratio: int = 1
-    """keep every n-th reference view"""
-    covis_num: int = 10
-    """pairs per image (SPEC 2.1)"""
-    every_neighbour: bool = False
-    """pair each image with its nearest valid views instead of the reference's partition"""
+    sfm: Annotated[ReconstructConfig, OmitArgPrefixes] = ReconstructConfig(down_ratio=1)
+    """the SfM's settings (here every reference view by default: --down-ratio 1)"""
     weights: Path | None = None
     """LoFTR checkpoint folder (None: the shipped loftr_sfm_tiny)"""
     no_progress: bool = False
@@ -46,14 +43,13 @@ class EvaluateSfmArgs:
 
 def run(argv: list[str]) -> int:
     args = parse(EvaluateSfmArgs, argv, prog="onepose evaluate-sfm")
-    check_side(args.side)
+    check_side(args.crop_size, "--crop-size")
     check_weights(args.weights)
     import dataclasses
 
     from onepose_jax.eval.sfm_eval import evaluate_objects, table
     from onepose_jax.nets.checkpoint import checkpoint_sha256
     from onepose_jax.nets.pretrained import load_network, weights_path
-    from onepose_jax.sfm.reconstruct import ReconstructConfig
 
     captures = list(args.captures)
     if not captures:
@@ -65,7 +61,7 @@ def run(argv: list[str]) -> int:
         unknown = [n for n in wanted if n not in by_name]
         if unknown:
             raise UsageError(f"--objects: no bundled object {unknown} (choose from {', '.join(by_name)})")
-        cfg = dataclasses.replace(PRESETS["default"], frames=args.frames, test_frames=2, crop_size=args.side)
+        cfg = dataclasses.replace(PRESETS["default"], frames=args.frames, test_frames=2, crop_size=args.crop_size)
         for n in wanted:
             obj = by_name[n]
             target = args.out / "captures" / obj.dir_name
@@ -74,9 +70,7 @@ def run(argv: list[str]) -> int:
             captures.append(target)
     model, _ = load_network("loftr", args.weights)
     folder = args.weights if args.weights is not None else weights_path("loftr_sfm_tiny")
-    config = ReconstructConfig(down_ratio=args.down_ratio, covis_num=args.covis_num,
-                               every_neighbour=args.every_neighbour)
-    results = evaluate_objects(captures, args.out, model, config,
+    results = evaluate_objects(captures, args.out, model, args.sfm,
                                weights_id=f"{folder.name}@sha256:{checkpoint_sha256(folder)}",
                                progress=not args.no_progress)
     print(table(results))

@@ -13,12 +13,14 @@ COLMAP work folder and report.json; a killed run resumes from its last finished 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated
 
-from onepose_jax.cli._args import UsageError, check_side, check_weights, parse
-from tyro.conf import Positional, arg
+from onepose_jax.cli._args import UsageError, check_weights, parse
+from onepose_jax.sfm.config import ReconstructConfig
+from tyro.conf import OmitArgPrefixes, Positional
 
 COMMAND = "reconstruct"
 HELP = "keypoint-free SfM: a reference capture (OnePose layout) -> an object model and its point clouds"
@@ -27,32 +29,20 @@ HELP = "keypoint-free SfM: a reference capture (OnePose layout) -> an object mod
 @dataclass(frozen=True)
 class ReconstructArgs:
     """Reconstruct an object from its reference sequence(s) with known poses (SPEC 2): LoFTR coarse matches,
-    COLMAP triangulation with the poses fixed, fine-matching track refinement and a depth-only LM solve."""
+    COLMAP triangulation with the poses fixed, fine-matching track refinement and a depth-only LM solve. The
+    SfM's own flags are the fields of `sfm.ReconstructConfig`."""
 
     capture: Positional[Path]
     """object folder in the OnePose layout (color/, intrin_ba/, poses_ba/ per sequence, box3d_corners.txt)"""
     out: Path = Path("out/model")
     """model folder to write"""
-    sequences: tuple[int, ...] = (0,)
-    """indices of the object's sequences to use (natural order; default: the first)"""
     weights: Path | None = None
     """LoFTR checkpoint folder (`onepose convert`, `onepose train export`; None: the shipped loftr_sfm_tiny)"""
-    down_ratio: int = 5
-    """keep every n-th image (the reference's 5)"""
-    covis_num: int = 10
-    """pairs per image (SPEC 2.1)"""
-    every_neighbour: bool = False
-    """pair each image with its nearest valid views (short captures) instead of the reference's partition"""
-    verification: Literal["colmap", "known-poses"] = "colmap"
-    """two-view verification: COLMAP's RANSAC (the reference's) or the epipolar test under the known poses"""
-    no_refine: bool = False
-    """skip the fine matching and depth solve (the coarse model only)"""
-    side: Annotated[int | None, arg(aliases=("--image-size",))] = None
-    """side the square crops are resized to before matching (None: the side the matcher of --matcher-weights
-    was trained at; the crops' own side where that checkpoint does not record one)"""
     matcher_weights: Path | None = None
     """the 2D-3D matcher checkpoint the model is built for (its trained side is the default --side; None: the
     shipped matcher_tiny)"""
+    sfm: Annotated[ReconstructConfig, OmitArgPrefixes] = ReconstructConfig()
+    """the SfM's settings"""
     force: bool = False
     """redo every stage even when its output is there"""
     no_progress: bool = False
@@ -65,11 +55,6 @@ def parse_args(argv: list[str]) -> ReconstructArgs:
 
 def run(argv: list[str]) -> int:
     args = parse_args(argv)
-    check_side(args.side)
-    if args.down_ratio < 1:
-        raise UsageError(f"--down-ratio must be >= 1, got {args.down_ratio}")
-    if args.covis_num < 1:
-        raise UsageError(f"--covis-num must be >= 1, got {args.covis_num}")
     if not (args.capture / "box3d_corners.txt").is_file():
         raise FileNotFoundError(f"{args.capture}: not an object folder of the OnePose layout (no box3d_corners.txt)")
     if args.out.exists() and not args.out.is_dir():
@@ -78,12 +63,9 @@ def run(argv: list[str]) -> int:
     check_weights(args.matcher_weights)
     from onepose_jax.nets.checkpoint import checkpoint_sha256
     from onepose_jax.nets.pretrained import load_network, trained_side, weights_path
-    from onepose_jax.sfm.reconstruct import ReconstructConfig, read_capture, reconstruct
+    from onepose_jax.sfm.reconstruct import read_capture, reconstruct
 
-    side = args.side or trained_side(args.matcher_weights)
-    config = ReconstructConfig(sequences=args.sequences, down_ratio=args.down_ratio, covis_num=args.covis_num,
-                               every_neighbour=args.every_neighbour, verification=args.verification,
-                               refine=not args.no_refine, side=side)
+    config = dataclasses.replace(args.sfm, side=args.sfm.side or trained_side(args.matcher_weights))
     read_capture(args.capture, config)  # the capture is checked before a network loads
     model, _ = load_network("loftr", args.weights)
     folder = args.weights if args.weights is not None else weights_path("loftr_sfm_tiny")

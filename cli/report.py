@@ -9,9 +9,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 from onepose_jax.cli._args import UsageError, parse
-from tyro.conf import Positional
+from onepose_jax.eval.metrics import Thresholds
+from tyro.conf import OmitArgPrefixes, Positional
 
 COMMAND = "report"
 HELP = "print the per-object and mean-over-objects table of a results.json / results.csv"
@@ -23,12 +25,8 @@ class ReportArgs:
 
     results: Positional[Path]
     """results.json or results.csv written by eval.report.write_report"""
-    cm_degree: tuple[float, ...] = (1.0, 3.0, 5.0)
-    """k of the "k cm-k deg" success rates (default: the reference's 1 3 5)"""
-    add_fraction: float = 0.1
-    """ADD(-S) success below this fraction of the object diameter"""
-    proj2d_px: float = 5.0
-    """Proj2D success below this mean reprojection distance (pixels, full image)"""
+    thresholds: Annotated[Thresholds, OmitArgPrefixes] = Thresholds()
+    """the success thresholds (default: the reference's)"""
 
 
 def parse_args(argv: list[str]) -> ReportArgs:
@@ -37,14 +35,12 @@ def parse_args(argv: list[str]) -> ReportArgs:
 
 def run(argv: list[str]) -> int:
     args = parse_args(argv)
-    if not args.cm_degree:
+    if not args.thresholds.cm_degree:
         raise UsageError("--cm-degree needs at least one value")
-    from onepose_jax.eval import metrics as M
     from onepose_jax.eval.report import format_table, read_csv, read_json, summarize
 
     if args.results.is_dir():
         raise IsADirectoryError(f"{args.results}: a folder; give its results.json or results.csv")
     frames = read_csv(args.results) if args.results.suffix.lower() == ".csv" else read_json(args.results)
-    th = M.Thresholds(cm_degree=args.cm_degree, add_fraction=args.add_fraction, proj2d_px=args.proj2d_px)
-    print(format_table(summarize(frames, th)))
+    print(format_table(summarize(frames, args.thresholds)))
     return 0

@@ -25,10 +25,14 @@ _CM_PER_UNIT = {"m": 100.0, "cm": 1.0, "mm": 0.1}
 class Thresholds:
     """Success thresholds; the defaults are the reference's (SPEC.md section 4)."""
 
-    cm_degree: tuple[float, ...] = (1.0, 3.0, 5.0)  # k for "k cm-k deg": R_err < k and t_err < k
-    add_fraction: float = 0.1  # ADD(-S) success if the mean distance < fraction * diameter
-    proj2d_px: float = 5.0  # Proj2D success if the mean reprojection distance < this (full image)
-    point_cloud_mm: tuple[float, ...] = (1.0, 3.0, 5.0)  # accuracy / completeness radii
+    cm_degree: tuple[float, ...] = (1.0, 3.0, 5.0)
+    """k of the "k cm-k deg" success rates: R_err < k deg and t_err < k cm"""
+    add_fraction: float = 0.1
+    """ADD(-S) success below this fraction of the object diameter"""
+    proj2d_px: float = 5.0
+    """Proj2D success below this mean reprojection distance (pixels, full image)"""
+    point_cloud_mm: tuple[float, ...] = (1.0, 3.0, 5.0)
+    """accuracy / completeness radii of point clouds (mm)"""
 
 
 REFERENCE_THRESHOLDS = Thresholds()

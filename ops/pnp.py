@@ -8,6 +8,13 @@ is returned as a failure with its reason; the reference's identity pose on failu
 `identity_on_failure`. OpenCV's RANSAC draws from its global generator, seeded here before each call, so a
 result is reproducible.
 
+Two other solvers sit behind the same interface (`PnPConfig.method`), for the cases the reference's EPnP serves
+badly (few inliers, inliers on one planar face, where EPnP's final refit on all inliers leaves the consensus):
+"colmap", COLMAP's P3P inside LO-RANSAC followed by a non-linear refinement of the inliers' reprojection error
+(`pycolmap.estimate_and_refine_absolute_pose`), and "magsac", OpenCV's USAC with MAGSAC++ scoring and sigma
+local optimisation, refit by SQPnP on its inliers (kept only where it lowers their error). "reference" is the
+reference's EPnP-RANSAC exactly, what `onepose bench pose` compares with the torch reference.
+
 `refine_pose` minimises the inliers' reprojection error over the 6 pose parameters (an axis-angle increment
 and a translation increment of the initial pose) with `optimistix.least_squares` (Levenberg-Marquardt, or
 Gauss-Newton) in the dtype of its inputs. The optimum is differentiable: optimistix's implicit adjoint gives
@@ -30,13 +37,20 @@ from onepose_jax.ops.geometry import axis_angle_to_matrix
 PNP_THRESHOLDS = {"onepose": 3.3, "lowtexture": 8.0, "val": 5.0}
 
 
+#: the solvers of `PnPConfig.method` (module docstring)
+PNP_METHODS = ("reference", "colmap", "magsac")
+
+
 @dataclass(frozen=True)
 class PnPConfig:
-    """threshold_px: RANSAC inlier threshold; iterations / confidence: OpenCV's RANSAC; scale: the object points
-    are multiplied by it for the solve (the reference's 1000); seed: OpenCV's RNG seed before each solve;
+    """threshold_px: RANSAC inlier threshold; iterations / confidence: the RANSAC's; scale: the object points are
+    multiplied by it for the OpenCV solves (the reference's 1000); seed: the RANSAC's seed before each solve;
     min_matches: fewer matches are a failure without a solve (EPnP needs 4; OpenCV's RANSAC wants 5 or more);
-    identity_on_failure: return the identity pose (the reference's behaviour) instead of None."""
+    identity_on_failure: return the identity pose (the reference's behaviour) instead of None; method: the
+    solver, "reference" (EPnP-RANSAC), "colmap" (P3P LO-RANSAC + refinement) or "magsac" (USAC MAGSAC++ +
+    SQPnP refit)."""
 
+    method: Literal["reference", "colmap", "magsac"] = "reference"
     threshold_px: float = PNP_THRESHOLDS["onepose"]
     iterations: int = 10000
     confidence: float = 0.99
@@ -51,6 +65,8 @@ class PnPConfig:
                              f"got {self}")
         if self.min_matches < 4:
             raise ValueError(f"min_matches must be >= 4 (EPnP's minimum), got {self.min_matches}")
+        if self.method not in PNP_METHODS:
+            raise ValueError(f"method must be one of {PNP_METHODS}, got {self.method!r}")
 
 
 class PnPResult(NamedTuple):
@@ -70,8 +86,8 @@ class PnPResult(NamedTuple):
 
 def ransac_pnp(points3d: Float[np.ndarray, "k 3"], points2d: Float[np.ndarray, "k 2"], K: Float[np.ndarray, "3 3"],
                config: PnPConfig = PnPConfig()) -> PnPResult:
-    """The reference's EPnP-RANSAC pose of matched object points [k, 3] (metres) and pixels [k, 2] (OpenCV
-    centres) under intrinsics K; see the module docstring."""
+    """The RANSAC pose (`config.method`; the reference's EPnP by default) of matched object points [k, 3]
+    (metres) and pixels [k, 2] (OpenCV centres) under intrinsics K; see the module docstring."""
     import cv2
 
     X = np.asarray(points3d, np.float64).reshape(-1, 3)
@@ -94,19 +110,14 @@ def ransac_pnp(points3d: Float[np.ndarray, "k 3"], points2d: Float[np.ndarray, "
         return failure("too-few-matches")
     if _collinear(X[rows]):
         return failure("degenerate-points")
-    cv2.setRNGSeed(config.seed)
+    solve = {"reference": _solve_epnp, "colmap": _solve_colmap, "magsac": _solve_magsac}[config.method]
     try:
-        ok, rvec, tvec, idx = cv2.solvePnPRansac(X[rows] * config.scale, x[rows], K, np.zeros(8),
-                                                 reprojectionError=config.threshold_px,
-                                                 iterationsCount=config.iterations, confidence=config.confidence,
-                                                 flags=cv2.SOLVEPNP_EPNP)
+        found = solve(X[rows], x[rows], K, config)
     except cv2.error as err:
         return failure(f"opencv-error: {str(err).strip().splitlines()[-1]}")
-    if not ok or idx is None:
+    if found is None:
         return failure("no-solution")
-    T = np.eye(4)
-    T[:3, :3] = cv2.Rodrigues(rvec)[0]
-    T[:3, 3] = tvec.reshape(3) / config.scale
+    T, idx = found
     if not np.all(np.isfinite(T)):
         return failure("no-solution")
     inliers = none.copy()
@@ -114,6 +125,85 @@ def ransac_pnp(points3d: Float[np.ndarray, "k 3"], points2d: Float[np.ndarray, "
     if _collinear(X[inliers]):  # a pose that only a line of points supports is free to turn about it
         return failure("degenerate-inliers")
     return PnPResult(T, inliers, "ok")
+
+
+def _pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, np.reshape(t, 3)
+    return T
+
+
+def _solve_epnp(X: np.ndarray, x: np.ndarray, K: np.ndarray, config: PnPConfig):
+    """The reference's EPnP-RANSAC: (T [4, 4], inlier rows) or None."""
+    import cv2
+
+    cv2.setRNGSeed(config.seed)
+    ok, rvec, tvec, idx = cv2.solvePnPRansac(X * config.scale, x, K, np.zeros(8),
+                                             reprojectionError=config.threshold_px,
+                                             iterationsCount=config.iterations, confidence=config.confidence,
+                                             flags=cv2.SOLVEPNP_EPNP)
+    if not ok or idx is None:
+        return None
+    return _pose(cv2.Rodrigues(rvec)[0], tvec / config.scale), idx.reshape(-1)
+
+
+def _solve_colmap(X: np.ndarray, x: np.ndarray, K: np.ndarray, config: PnPConfig):
+    """COLMAP's P3P LO-RANSAC and non-linear refinement (one thread, seeded): (T, inlier rows) or None. The
+    camera is K as a pinhole; COLMAP's +0.5 pixel-centre shift cancels, as the pixels and K's principal point
+    are both OpenCV's."""
+    import pycolmap
+
+    w, h = max(1, int(round(2 * K[0, 2] + 1))), max(1, int(round(2 * K[1, 2] + 1)))
+    camera = pycolmap.Camera(model="PINHOLE", width=w, height=h, params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+    options = pycolmap.AbsolutePoseEstimationOptions()
+    options.ransac.max_error = config.threshold_px
+    options.ransac.max_num_trials = config.iterations
+    options.ransac.confidence = config.confidence
+    options.ransac.random_seed = config.seed
+    options.ransac.num_threads = 1
+    found = pycolmap.estimate_and_refine_absolute_pose(x, X, camera, options)
+    if found is None:
+        return None
+    T = np.eye(4)
+    T[:3, :4] = found["cam_from_world"].matrix()
+    return T, np.flatnonzero(np.asarray(found["inlier_mask"], bool))
+
+
+def _solve_magsac(X: np.ndarray, x: np.ndarray, K: np.ndarray, config: PnPConfig):
+    """OpenCV's USAC (MAGSAC++ score, sigma local optimisation and polish), then SQPnP on its inliers where that
+    lowers their RMS reprojection error: (T, inlier rows) or None."""
+    import cv2
+
+    params = cv2.UsacParams()
+    params.sampler = cv2.SAMPLING_UNIFORM
+    params.score = cv2.SCORE_METHOD_MAGSAC
+    params.loMethod = cv2.LOCAL_OPTIM_SIGMA
+    params.final_polisher = cv2.MAGSAC
+    params.threshold = config.threshold_px
+    params.confidence = config.confidence
+    params.maxIterations = config.iterations
+    params.randomGeneratorState = config.seed
+    ok, _, rvec, tvec, idx = cv2.solvePnPRansac(X * config.scale, x, K, np.zeros(5), params=params)
+    if not ok or idx is None or len(idx) == 0:
+        return None
+    idx = idx.reshape(-1)
+    T = _pose(cv2.Rodrigues(rvec)[0], tvec / config.scale)
+    if len(idx) >= 4:
+        ok, rvec2, tvec2 = cv2.solvePnP(X[idx] * config.scale, x[idx], K, np.zeros(5), flags=cv2.SOLVEPNP_SQPNP)
+        if ok:
+            T2 = _pose(cv2.Rodrigues(rvec2)[0], tvec2 / config.scale)
+            if _rms_error(T2, X[idx], x[idx], K) < _rms_error(T, X[idx], x[idx], K):
+                T = T2
+    return T, idx
+
+
+def _rms_error(T: np.ndarray, X: np.ndarray, x: np.ndarray, K: np.ndarray) -> float:
+    """RMS reprojection error (px) of matches under a pose; inf where a point is at or behind the camera."""
+    cam = X @ T[:3, :3].T + T[:3, 3]
+    if np.any(cam[:, 2] <= 0):
+        return float("inf")
+    uv = cam[:, :2] / cam[:, 2:] * np.diag(K)[:2] + K[:2, 2]
+    return float(np.sqrt(np.mean(np.sum((uv - x) ** 2, axis=1))))
 
 
 def _collinear(X: np.ndarray, rel: float = 1e-6) -> bool:

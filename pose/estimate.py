@@ -31,30 +31,39 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from onepose_jax.ops.pnp import PnPConfig, RefineConfig, ransac_pnp
 from onepose_jax.ops.side import check_side
 from onepose_jax.pose.matchers import Matcher2D3D, PerImage, as_matcher_2d3d, resolve_side
 from onepose_jax.pose.query import query_views
+from tyro.conf import Suppress as tyro_suppress
+from tyro.conf import arg as tyro_arg
 
 
 @dataclass(frozen=True)
 class EstimateConfig:
-    """side: side of the query crops the matcher sees (None: the object model's side, the one it was built at;
-    any other value must equal it); pnp: the PnP-RANSAC settings (the reference's threshold is 3.3 px on
-    OnePose data, 8 px on OnePose_LowTexture, `ops.pnp.PNP_THRESHOLDS`); batch: frames per call of the matcher
-    (`estimate_sequence`); crop: "gt-box" (the reference's protocol: `color/` crops cut by the true pose) or
-    "detect" (full frames, `estimate_sequence_detect`); refine: refine each solved pose on its inliers
-    (`refine_config`)."""
+    """The estimation settings; `onepose estimate` takes its `--side`, `--batch`, `--crop` and `--no-refine` from
+    these fields. pnp: the PnP-RANSAC settings (the reference's threshold is 3.3 px on OnePose data, 8 px on
+    OnePose_LowTexture, `ops.pnp.PNP_THRESHOLDS`; the command's `--pnp-threshold`); refine_config: the
+    refinement's solve."""
 
-    side: int | None = None
+    side: Annotated[int | None, tyro_arg(aliases=("--size",))] = None
+    """side of the query crops the matcher sees (None: the object model's own, the side it was built at; another
+    side is refused)"""
     batch: int = 4
-    crop: str = "gt-box"
-    pnp: PnPConfig = field(default_factory=PnPConfig)
+    """query frames per call of the matcher (padded to a power of two; the poses do not depend on it)"""
+    crop: Literal["gt-box", "detect"] = "gt-box"
+    """gt-box: the `color/` crops of the true pose (the reference's protocol); detect: the full frames of
+    `color_full/` with `intrin/`, the object found by matching reference views with LoFTR, then tracked by the
+    previous pose (no true pose needed)"""
+    pnp: Annotated[PnPConfig, tyro_suppress] = field(default_factory=PnPConfig)
+    """the PnP-RANSAC settings"""
     refine: bool = True
-    refine_config: RefineConfig = field(default_factory=RefineConfig)
+    """refine each solved pose on its inliers (off: keep PnP's pose)"""
+    refine_config: Annotated[RefineConfig, tyro_suppress] = field(default_factory=RefineConfig)
+    """the refinement's solve"""
 
     def __post_init__(self) -> None:
         if self.side is not None:

@@ -17,40 +17,14 @@ matched pixels flow through optimistix's implicit adjoint: `refined_points` is d
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
-from typing import Literal, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 from onepose_jax.ops.geometry import backproject, invert, project, transform_points
-
-Solver = Literal["lm", "gauss-newton"]
-
-
-@dataclass(frozen=True)
-class DepthSolveConfig:
-    """solver: 'lm' (Levenberg-Marquardt, the reference's SecondOrder) or 'gauss-newton'; max_steps: solver
-    iterations (the reference's DeepLM runs at most 14 LM steps); rtol / atol: optimistix's step and
-    function tolerances (relative / absolute); obs_buckets: padded observation counts per track (a track
-    with more observations than the largest bucket keeps its first that many); track_bucket: tracks per
-    call are padded to a multiple of this."""
-
-    solver: Solver = "lm"
-    max_steps: int = 15
-    rtol: float = 1e-8
-    atol: float = 1e-8
-    obs_buckets: tuple[int, ...] = (4, 8, 16, 32, 64)
-    track_bucket: int = 256
-
-    def __post_init__(self) -> None:
-        if self.solver not in ("lm", "gauss-newton"):
-            raise ValueError(f"DepthSolveConfig.solver must be 'lm' or 'gauss-newton', got {self.solver!r}")
-        if self.max_steps < 1 or self.track_bucket < 1 or not self.obs_buckets or min(self.obs_buckets) < 1:
-            raise ValueError("DepthSolveConfig: max_steps, track_bucket and every obs bucket must be >= 1")
-        if not (self.rtol > 0 and self.atol > 0):
-            raise ValueError("DepthSolveConfig: rtol and atol must be > 0")
+from onepose_jax.sfm.config import DepthSolveConfig
 
 
 class Tracks(NamedTuple):

@@ -26,53 +26,17 @@ import io
 import json
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from onepose_jax.ops.files import atomic_write_bytes, atomic_write_text, write_ply
-from onepose_jax.ops.side import check_side
-from onepose_jax.sfm.depth_solve import DepthSolveConfig
+from onepose_jax.sfm.config import ReconstructConfig
 
 
 class ReconstructionError(ValueError):
     """A capture the SfM cannot reconstruct (too few frames, no matches, no points): names the capture and why."""
-
-
-@dataclass(frozen=True)
-class ReconstructConfig:
-    """sequences: indices of the object's sequences to use (default: the first, as the reference does for
-    test objects); down_ratio: keep every n-th image (the reference's 5); covis_num / min_rotation: the pairs
-    (SPEC 2.1); every_neighbour: the k nearest valid images as pairs instead of the reference's unsorted
-    partition (for short captures); coarse_thr: LoFTR's coarse threshold (None: the checkpoint's); verification:
-    'colmap' (the reference's RANSAC) or 'known-poses'; refine: run the fine stage and depth solve;
-    box_filter / max_points / merge_dist: the post-processing (SPEC 2.5); side: resize the square `color/`
-    crops to this side before matching (None: as they are). The model records the side its features were
-    computed at (`ObjectModel.side`), and queries are matched at that side; its observations stay in `color/`
-    pixels."""
-
-    sequences: tuple[int, ...] = (0,)
-    down_ratio: int = 5
-    covis_num: int = 10
-    min_rotation: float = 10.0
-    every_neighbour: bool = False
-    coarse_thr: float | None = None
-    verification: Literal["colmap", "known-poses"] = "colmap"
-    refine: bool = True
-    depth: DepthSolveConfig = field(default_factory=DepthSolveConfig)
-    box_filter: bool = True
-    max_points: int = 15000
-    merge_dist: float = 1e-3
-    side: int | None = None
-
-    def __post_init__(self) -> None:
-        if self.side is not None:
-            check_side(self.side)
-        if self.down_ratio < 1:
-            raise ValueError(f"down_ratio must be >= 1, got {self.down_ratio}")
-        if not self.sequences:
-            raise ValueError("sequences must name at least one sequence")
 
 
 # ------------------------------------------------------------------------------------------------ input

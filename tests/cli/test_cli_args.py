@@ -38,33 +38,40 @@ def test_the_command_list_is_complete():
 
 
 def test_reconstruct_flags():
+    """The SfM's flags are the fields of `ReconstructConfig` (one definition, its help text the field's)."""
     from onepose_jax.cli import reconstruct
+    from onepose_jax.sfm.config import ReconstructConfig
 
     a = reconstruct.parse_args("CAP --out M --sequences 0 1 --weights W --down-ratio 2 --covis-num 6 --every-neighbour "
                                "--verification known-poses --no-refine --force --no-progress".split())
-    assert a == reconstruct.ReconstructArgs(capture=Path("CAP"), out=Path("M"), sequences=(0, 1), weights=Path("W"),
-                                            down_ratio=2, covis_num=6, every_neighbour=True,
-                                            verification="known-poses", no_refine=True, force=True, no_progress=True)
-    assert reconstruct.parse_args("CAP --side 256".split()).side == 256
-    assert reconstruct.parse_args("CAP --image-size 192".split()).side == 192  # the old name, an alias
+    assert a == reconstruct.ReconstructArgs(capture=Path("CAP"), out=Path("M"), weights=Path("W"), force=True,
+                                            no_progress=True,
+                                            sfm=ReconstructConfig(sequences=(0, 1), down_ratio=2, covis_num=6,
+                                                                  every_neighbour=True, verification="known-poses",
+                                                                  refine=False))
+    assert reconstruct.parse_args("CAP --side 256".split()).sfm.side == 256
+    assert reconstruct.parse_args("CAP --image-size 192".split()).sfm.side == 192  # the old name, an alias
     assert reconstruct.parse_args("CAP --matcher-weights W".split()).matcher_weights == Path("W")
     d = reconstruct.parse_args(["CAP"])
-    assert d.sequences == (0,) and d.down_ratio == 5 and d.covis_num == 10 and d.verification == "colmap"
-    assert d.side is None and d.matcher_weights is None  # None: the matcher's trained side
+    assert d.sfm == ReconstructConfig() and d.matcher_weights is None  # side None: the matcher's trained side
 
 
 def test_estimate_flags():
+    """--side, --batch, --crop and --no-refine are the fields of `pose.EstimateConfig`."""
     from onepose_jax.cli import estimate
+    from onepose_jax.pose.estimate import EstimateConfig
 
     a = estimate.parse_args("M S1 S2 --out O --weights W --baseline sift --side 128 --thr 0.2 --pnp-threshold 8 "
                             "--no-refine --batch 8 --no-pictures --capture C".split())
     assert a == estimate.EstimateArgs(model=Path("M"), sequences=(Path("S1"), Path("S2")), out=Path("O"),
-                                      weights=Path("W"), baseline="sift", side=128, thr=0.2, pnp_threshold=8.0,
-                                      no_refine=True, batch=8, no_pictures=True, capture=Path("C"))
-    assert estimate.parse_args("M S --size 192".split()).side == 192  # the old name, an alias
+                                      weights=Path("W"), baseline="sift", thr=0.2, pnp_threshold=8.0,
+                                      no_pictures=True, capture=Path("C"),
+                                      estimate=EstimateConfig(side=128, batch=8, refine=False))
+    assert estimate.parse_args("M S --size 192 --crop detect".split()).estimate == EstimateConfig(side=192,
+                                                                                               crop="detect")
     d = estimate.parse_args(["M", "S"])
-    assert d.weights is None and d.baseline == "none" and d.pnp_threshold == 3.3 and not d.no_refine
-    assert d.batch == 4 and not d.no_pictures and d.side is None and d.capture is None
+    assert d.weights is None and d.baseline == "none" and d.pnp_threshold == 3.3 and d.estimate == EstimateConfig()
+    assert not d.no_pictures and d.capture is None
 
 
 def test_evaluate_matcher_flags():
@@ -121,12 +128,14 @@ def test_bench_flags():
 
 
 def test_report_flags():
-    a = report.parse_args("F --cm-degree 2 10 --proj2d-px 10 --add-fraction 0.2".split())
-    assert a == report.ReportArgs(results=Path("F"), cm_degree=(2.0, 10.0), add_fraction=0.2, proj2d_px=10.0)
+    """The thresholds' flags are the fields of `eval.metrics.Thresholds`."""
     from onepose_jax.eval.metrics import REFERENCE_THRESHOLDS as ref
+    from onepose_jax.eval.metrics import Thresholds
 
-    d = report.parse_args(["F"])  # the defaults are the reference's thresholds
-    assert (d.cm_degree, d.add_fraction, d.proj2d_px) == (ref.cm_degree, ref.add_fraction, ref.proj2d_px)
+    a = report.parse_args("F --cm-degree 2 10 --proj2d-px 10 --add-fraction 0.2".split())
+    assert a == report.ReportArgs(results=Path("F"),
+                                  thresholds=Thresholds(cm_degree=(2.0, 10.0), add_fraction=0.2, proj2d_px=10.0))
+    assert report.parse_args(["F"]).thresholds == ref  # the defaults are the reference's thresholds
 
 
 def test_convert_flags():
@@ -210,11 +219,17 @@ def _bad_inputs(tmp: Path) -> list[tuple[list[str], int, str]]:
         (["reconstruct", str(tmp), "--out", str(tmp / "m"), "--weights", str(tmp / "none")], 1,
          "no box3d_corners.txt"),
         (["import-model", str(tmp), "--out", str(tmp / "m")], 1, "not a reference SfM output folder"),
-        (["evaluate-sfm", "--crop-size", "60", "--out", str(tmp / "m")], 2, "--side must be"),
+        (["evaluate-sfm", "--crop-size", "60", "--out", str(tmp / "m")], 2, "--crop-size must be"),
         (["evaluate-matcher", str(tmp), "--models", "A", "B", "--weights", str(tmp)], 2, "names 2 object models for 1"),
         (["estimate", str(tmp), str(tmp), "--size", "100"], 2, "--side must be a multiple of 8"),
         (["reconstruct", str(tmp), "--side", "100"], 2, "--side must be a multiple of 8"),
         (["estimate", str(tmp), str(tmp), "--batch", "0"], 2, "--batch must be >= 1"),
+        (["estimate", str(tmp), str(tmp), "--pnp-threshold", "-1"], 2, "--pnp-threshold must be > 0"),
+        (["estimate", str(tmp), str(tmp), "--pnp-threshold", "nan"], 2, "--pnp-threshold must be > 0"),
+        (["estimate", str(tmp), str(tmp), "--thr", "2"], 2, "--thr must be in [0, 1]"),
+        (["estimate", str(tmp), str(tmp), "--crop", "box"], 2, "--crop"),
+        (["reconstruct", str(tmp), "--covis-num", "0"], 2, "--covis-num must be >= 1"),
+        (["evaluate-sfm", "--down-ratio", "0", "--out", str(tmp / "m")], 2, "--down-ratio must be >= 1"),
         (["demo", "--size", "60"], 2, "--side must be a multiple of 8 and >= 64"),
         (["evaluate-poses", "--size", "60"], 2, "--side must be a multiple of 8 and >= 64"),
         (["evaluate-poses", str(tmp / "nocap")], 1, "no box3d_corners.txt"),

@@ -42,6 +42,40 @@ def test_ransac_recovers_the_pose_through_outliers():
     np.testing.assert_array_equal(again.T_cam_obj, r.T_cam_obj)
 
 
+@pytest.mark.parametrize("method", ["reference", "colmap", "magsac"])
+def test_each_solver_recovers_an_exact_pose_through_outliers(method):
+    """Exact matches mixed with 30 % outliers: every solver returns the true pose (to float round-off), with the
+    exact matches as its inliers, also where the points lie on one plane (one face of an object); a second run
+    gives the same answer (seeded)."""
+    X, x, T, bad = _scene(seed=3, noise=0.0)
+    cfg = PnPConfig(threshold_px=2.0, method=method)
+    r = ransac_pnp(X, x, K, cfg)
+    assert r.ok, r.status
+    R_err, t_err = pose_errors(r.T_cam_obj, T)
+    assert R_err < 1e-3 and t_err < 1e-5, (method, R_err, t_err)
+    assert (r.inliers & bad).sum() <= 1 and r.inliers[~bad].all()
+    np.testing.assert_array_equal(ransac_pnp(X, x, K, cfg).T_cam_obj, r.T_cam_obj)
+    flat = X.copy()
+    flat[:, 2] = 0.0
+    cam = flat @ T[:3, :3].T + T[:3, 3]
+    xf = (cam @ K.T)[:, :2] / (cam @ K.T)[:, 2:]
+    xf[bad] = x[bad]
+    r = ransac_pnp(flat, xf, K, cfg)
+    assert r.ok and pose_errors(r.T_cam_obj, T)[0] < 1e-3, (method, r.status)
+
+
+@pytest.mark.parametrize("method", ["colmap", "magsac"])
+def test_each_solver_records_failures(method, unchecked):
+    cfg = PnPConfig(threshold_px=0.01, method=method)
+    rng = np.random.default_rng(1)  # pure noise: no pose explains enough of it
+    r = ransac_pnp(rng.uniform(-0.1, 0.1, (40, 3)), rng.uniform(0, 511, (40, 2)), K, cfg)
+    assert r.T_cam_obj is None or r.inliers.sum() < 10
+    X, x, _, _ = _scene(n=5)
+    assert ransac_pnp(X, x, K, cfg).status == "too-few-matches"
+    with pytest.raises(ValueError, match="method must be one of"):
+        PnPConfig(method="p3p")
+
+
 def test_failures_are_recorded_not_identity(unchecked):
     X, x, _, _ = _scene(n=5)
     r = ransac_pnp(X, x, K)
