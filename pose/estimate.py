@@ -26,6 +26,7 @@ not worse), and with `--crop detect` how the crop was found and its box. Estimat
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from collections.abc import Sequence
@@ -114,6 +115,7 @@ class FrameRecord:
                    box=None if box is None else tuple(int(v) for v in box))
 
 
+@functools.cache
 def _refine_program(config: RefineConfig):
     import jax
     from onepose_jax.ops.pnp import refine_pose

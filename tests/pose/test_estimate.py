@@ -278,3 +278,12 @@ def test_the_default_commands_match_at_the_models_side(capture_512, tmp_path, ca
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "512" in err[0] and "side 256" in err[0], err
     assert not (tmp_path / "ec").exists()  # refused before any work
+
+
+def test_the_refinement_compiles_once_per_config():
+    """Every frame reuses one jitted solve per refinement config (a fresh program per frame costs a second)."""
+    from onepose_jax.ops.pnp import RefineConfig
+    from onepose_jax.pose import estimate as E
+
+    assert E._refine_program(RefineConfig()) is E._refine_program(RefineConfig())
+    assert E._refine_program(RefineConfig(max_steps=5)) is not E._refine_program(RefineConfig())
