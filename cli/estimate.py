@@ -16,6 +16,7 @@ from typing import Annotated, Literal
 
 from onepose_jax.cli._args import UsageError, check_weights, parse
 from onepose_jax.pose.estimate import EstimateConfig
+from onepose_jax.pose.matchers import MatchSelection
 from tyro.conf import OmitArgPrefixes, Positional
 
 COMMAND = "estimate"
@@ -52,6 +53,8 @@ class EstimateArgs:
     provenance records; either way it must hold the model's reference images unchanged)"""
     estimate: Annotated[EstimateConfig, OmitArgPrefixes] = EstimateConfig()
     """the estimation settings"""
+    select: Annotated[MatchSelection, OmitArgPrefixes] = MatchSelection()
+    """which of the matcher's matches go on to PnP"""
     no_pictures: bool = False
     """skip the box pictures and the success-rate curves"""
 
@@ -92,7 +95,7 @@ def run(argv: list[str]) -> int:
         raise UsageError(str(err)) from None
     config = dataclasses.replace(est, pnp=PnPConfig(method=args.pnp, threshold_px=args.pnp_threshold))
     net, _ = load_network("matcher", args.weights)
-    methods = {"ours": matcher_2d3d(net, model, args.thr, max_batch=est.batch)}
+    methods = {"ours": matcher_2d3d(net, model, args.thr, max_batch=est.batch, select=args.select)}
     if args.baseline == "sift":
         from onepose_jax.eval.sift import sift_baseline
 

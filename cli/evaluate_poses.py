@@ -12,13 +12,15 @@ are scored together (per object, the reference's mean over objects, pooled): `ev
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
 
 from onepose_jax.cli._args import UsageError, check_side, check_weights, parse
-from tyro.conf import Positional, arg
+from onepose_jax.pose.matchers import MatchSelection
+from tyro.conf import OmitArgPrefixes, Positional, arg
 
 COMMAND = "evaluate-poses"
 HELP = "held-out 6-DoF pose figures over several objects (reconstruct + estimate), ours beside SIFT"
@@ -50,6 +52,11 @@ class EvaluatePosesArgs:
     """PnP-RANSAC reprojection threshold in pixels of the query crop"""
     no_refine: bool = False
     """keep PnP's pose (no refinement on its inliers)"""
+    select: Annotated[MatchSelection, OmitArgPrefixes] = MatchSelection()
+    """which of the matcher's matches go on to PnP"""
+    analyse: bool = False
+    """also analyse every test frame (gt-box crops): the cause of each miss and the oracle figures (PnP on the
+    correct matches only, without the refinement, on the coarse cells), into <out>/analysis.json and .md"""
     no_sift: bool = False
     """skip the SIFT baseline"""
     force: bool = False
@@ -90,9 +97,10 @@ def run(argv: list[str]) -> int:
     config = EstimateConfig(crop=args.crop, refine=not args.no_refine,
                             pnp=PnPConfig(method=args.pnp, threshold_px=args.pnp_threshold))
     result = run_pose_eval(captures, args.out, net, loftr, config=config, side=side, sift=not args.no_sift,
-                           force=args.force)
+                           force=args.force, select=args.select, analyse=args.analyse)
     report = {"captures": [str(c) for c in captures], "crop": args.crop, "side": side, "pnp": args.pnp,
               "pnp_threshold": args.pnp_threshold, "refine": not args.no_refine,
+              "select": dataclasses.asdict(args.select),
               "weights": str(args.weights or "matcher_tiny (shipped)"), "points": result.points,
               "seconds": result.seconds,
               "mean_over_objects": {m: s.mean_over_objects for m, s in result.summaries.items()},
@@ -101,5 +109,9 @@ def run(argv: list[str]) -> int:
     for method, summary in result.summaries.items():
         print(f"\n{method}:\n{format_table(summary)}")
     print(f"\n{methods_table(result.summaries)}")
+    if args.analyse:
+        from onepose_jax.eval.pose_analysis import analysis_table
+
+        print(f"\nanalysis (success rates in %, then frames per cause):\n{analysis_table(result.analysis)}")
     print(f"\nwrote {args.out / 'report.json'}, {args.out}/<method>/results.json and {args.out / 'cm_degree_curve.png'}")
     return 0

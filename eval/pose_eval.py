@@ -22,6 +22,7 @@ sequences with the same key in one call are refused.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from collections.abc import Callable, Sequence
@@ -166,24 +167,28 @@ def estimate_methods(methods: dict[str, Matcher2D3D | PerImage], sequences: list
 @dataclass
 class PoseEval:
     """summaries: method -> `eval.report.Summary` over every object; points: object -> model points;
-    seconds: object -> {"reconstruct", "estimate"}; out: the output folder."""
+    seconds: object -> {"reconstruct", "estimate"}; out: the output folder; analysis: object -> the summary of
+    `eval.pose_analysis` (with `analyse`)."""
 
     summaries: dict[str, Any]
     points: dict[str, int] = field(default_factory=dict)
     seconds: dict[str, dict[str, float]] = field(default_factory=dict)
     out: Path = Path(".")
+    analysis: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
 def run_pose_eval(captures: Sequence[str | Path], out: str | Path, matcher, loftr, *,
                   config: EstimateConfig | None = None, side: int | None = None, sift: bool = True,
                   detector_config=None, force: bool = False, progress: bool = True,
-                  log: Callable[[str], None] | None = None) -> PoseEval:
+                  log: Callable[[str], None] | None = None, select=None, analyse: bool = False) -> PoseEval:
     """The pipeline of the module docstring. config: the estimation settings (default `EstimateConfig()`; its
     side, where set, must equal the models'); side: the side each object is reconstructed at (None:
     `config.side`, else the side `matcher` was trained at, `nets.pretrained.trained_side`); matcher: a
     `nets.matcher.OnePosePlusMatcher`, loftr: the `nets.loftr.LoFTR` of the SfM (and of the detector with
     `config.crop == "detect"`, `detector_config` a `pose.detect.DetectConfig`). `force` redoes every
-    reconstruction."""
+    reconstruction; select: which of our matcher's matches go on to PnP (a `pose.matchers.MatchSelection`,
+    default all); analyse: also run `eval.pose_analysis` on each test sequence (gt-box crops) into
+    `<out>/analysis.json` and `<out>/analysis.md`."""
     from onepose_jax.data.onepose import read_object
     from onepose_jax.eval import pictures as P
     from onepose_jax.eval.report import write_report
@@ -212,7 +217,8 @@ def run_pose_eval(captures: Sequence[str | Path], out: str | Path, matcher, loft
         t_sfm = time.perf_counter() - t0
         log(f"{cap.name}: object model of {report['frames']} reference views at {model.side} px, "
             f"{model.num_points} points ({t_sfm:.1f} s)")
-        methods: dict[str, Matcher2D3D] = {"ours": matcher_2d3d(matcher, model, max_batch=config.batch)}
+        methods: dict[str, Matcher2D3D] = {"ours": matcher_2d3d(matcher, model, max_batch=config.batch,
+                                                                select=select)}
         if sift:
             methods["sift"] = sift_baseline(model, out / "estimate" / cap.name / "sift_sfm")
         detector = None
@@ -226,6 +232,14 @@ def run_pose_eval(captures: Sequence[str | Path], out: str | Path, matcher, loft
                                   log=lambda line, name=cap.name: log(f"{name}: {line}"))
         result.seconds[cap.name] = {"reconstruct": t_sfm, "estimate": time.perf_counter() - t0}
         result.points[cap.name] = model.num_points
+        if analyse:
+            from onepose_jax.eval.pose_analysis import analyse_sequence, summarize_analysis
+            from onepose_jax.pose.matchers import MatchSelection
+
+            at_coarse = dataclasses.replace(select or MatchSelection(), keypoints="coarse")
+            rows = analyse_sequence(methods["ours"], seqs[-1], dataclasses.replace(config, crop="gt-box"),
+                                    coarse=matcher_2d3d(matcher, model, max_batch=config.batch, select=at_coarse))
+            result.analysis[cap.name] = {**summarize_analysis(rows), "per_frame": rows}
         for method, (_, frs) in scored.items():
             frames.setdefault(method, []).extend(frs)
     curves = {}
@@ -234,4 +248,12 @@ def run_pose_eval(captures: Sequence[str | Path], out: str | Path, matcher, loft
         curves[method] = (CURVE_KS, P.cm_degree_curve(frs, CURVE_KS))
     P.plot_success_curves(out / "cm_degree_curve.png", curves, "k (cm, deg)",
                           title="k cm - k deg success (mean over objects)")
+    if analyse:
+        import json
+
+        from onepose_jax.eval.pose_analysis import analysis_table
+        from onepose_jax.ops.files import atomic_write_text
+
+        atomic_write_text(out / "analysis.json", json.dumps(result.analysis, indent=1) + "\n")
+        atomic_write_text(out / "analysis.md", analysis_table(result.analysis) + "\n")
     return result

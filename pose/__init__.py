@@ -12,7 +12,7 @@ from onepose_jax.ops._exports import lazy_exports
 
 __all__, __getattr__, __dir__ = lazy_exports(__name__, {
     "query": ("QueryView", "query_views"),
-    "matchers": ("Matcher2D3D", "NetMatcher2D3D", "as_matcher_2d3d", "loftr_matcher", "matcher_2d3d",
+    "matchers": ("MatchSelection", "Matcher2D3D", "NetMatcher2D3D", "as_matcher_2d3d", "loftr_matcher", "matcher_2d3d",
                  "resolve_side"),
     "estimate": ("EstimateConfig", "FrameRecord", "estimate_sequence", "estimate_sequence_detect", "read_estimates",
                  "refine_padded", "solve_frame", "write_estimates"),

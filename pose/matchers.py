@@ -11,7 +11,8 @@ time). `Matcher2D2D` is the interface of the 2D-2D matchers (image0, image1 -> k
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Protocol, runtime_checkable
+from dataclasses import dataclass
+from typing import Literal, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -77,7 +78,49 @@ Matcher2D2D = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, n
 
 def _matcher_forward(m, image, kp, dc, df, valid, thr):
     out = m(image, kp, dc, df, valid, thr=thr, conf_matrix=False)  # inference: no matrix out
-    return out.mkpts_3d, out.mkpts_query_f, out.valid
+    return out.mkpts_3d, out.mkpts_query_f, out.mkpts_query_c, out.mconf, out.expec_f[..., 2], out.valid
+
+
+@dataclass(frozen=True)
+class MatchSelection:
+    """Which of the network's 2D-3D matches go on to PnP, and in which order.
+
+    keypoints: "fine" (the fine stage's sub-cell positions, the reference's) or "coarse" (the coarse cells'
+    positions: the fine stage's ablation); order: "network" (the network's order, the reference's) or "confidence"
+    (highest coarse confidence first, for a sampler that can use it); top_k: keep the `top_k` most confident
+    matches (None: all); max_std: drop matches whose fine-stage std (the spread of the fine heatmap, in
+    normalised window units) exceeds it (None: keep all)."""
+
+    keypoints: Literal["fine", "coarse"] = "fine"
+    """fine: the fine stage's positions (the reference's); coarse: the coarse cells' (the fine stage's ablation)"""
+    order: Literal["network", "confidence"] = "network"
+    """network: the network's order (the reference's); confidence: the most confident first"""
+    top_k: int | None = None
+    """keep only the top_k most confident matches (None: all)"""
+    max_std: float | None = None
+    """drop matches whose fine-stage std exceeds this (normalised window units; None: keep all)"""
+
+    def __post_init__(self) -> None:
+        if self.keypoints not in ("fine", "coarse") or self.order not in ("network", "confidence"):
+            raise ValueError(f"keypoints must be 'fine' or 'coarse' and order 'network' or 'confidence', got {self}")
+        if self.top_k is not None and self.top_k < 1:
+            raise ValueError(f"top_k must be >= 1, got {self.top_k}")
+        if self.max_std is not None and not self.max_std > 0:
+            raise ValueError(f"max_std must be > 0, got {self.max_std}")
+
+    def apply(self, pts: np.ndarray, pix_f: np.ndarray, pix_c: np.ndarray, conf: np.ndarray,
+              std: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The selected (points [k, 3], pixels [k, 2]) of one query's valid matches."""
+        keep = np.ones(len(pts), bool) if self.max_std is None else std <= self.max_std
+        rows = np.flatnonzero(keep)
+        if self.order == "confidence" or self.top_k is not None:
+            rows = rows[np.argsort(-conf[rows], kind="stable")]
+            if self.top_k is not None:
+                rows = rows[:self.top_k]
+            if self.order == "network":
+                rows = np.sort(rows)
+        pix = pix_f if self.keypoints == "fine" else pix_c
+        return pts[rows], pix[rows]
 
 
 def batch_bucket(n: int, max_batch: int) -> int:
@@ -97,12 +140,13 @@ class NetMatcher2D3D:
     query; `match.batch(images)` runs up to `max_batch` queries per call through the same jitted forward, the
     batch padded to a power of two (`batch_bucket`) by repeating the last image, so a sequence of any length
     compiles at most log2(max_batch) + 1 programs. Each query's matches are those it gets alone (the network
-    treats batch rows independently; tests/eval/test_estimate.py checks batched against single). thr: the
-    coarse threshold (None = the network config's).
+    treats batch rows independently; tests/pose/test_estimate.py checks batched against single). thr: the
+    coarse threshold (None = the network config's); select: which matches go on, in which order
+    (`MatchSelection`; default: all, as the reference).
     """
 
     def __init__(self, matcher, model, thr: float | None = None, point_slots: int | None = None,
-                 max_batch: int = 4):
+                 max_batch: int = 4, select: MatchSelection | None = None):
         import jax.numpy as jnp
         from onepose_jax.nets.jitted import bind
         from onepose_jax.nets.points import pad_points
@@ -111,6 +155,7 @@ class NetMatcher2D3D:
             raise ValueError(f"max_batch must be >= 1, got {max_batch}")
         check_features(matcher, model)
         self.matcher, self.thr, self.max_batch = matcher, thr, int(max_batch)
+        self.select = MatchSelection() if select is None else select
         self.side = model.side
         # jitted once per structure and input shape, shared by every model; the module graph walked once here
         self._forward = bind(_matcher_forward, matcher, ("thr",))
@@ -123,8 +168,9 @@ class NetMatcher2D3D:
         b = images.shape[0]
         args = [jnp.broadcast_to(x, (b,) + x.shape[1:]) for x in self._points]
         x = jnp.asarray(images, jnp.float32)[..., None]
-        pts, pix, valid = (np.asarray(a) for a in self._forward(x, *args, thr=self.thr))
-        return [(pts[i][valid[i]], pix[i][valid[i]]) for i in range(b)]
+        pts, pix_f, pix_c, conf, std, valid = (np.asarray(a) for a in self._forward(x, *args, thr=self.thr))
+        return [self.select.apply(pts[i][v], pix_f[i][v], pix_c[i][v], conf[i][v], std[i][v])
+                for i, v in enumerate(valid)]
 
     def _check(self, images: np.ndarray) -> None:
         if images.ndim != 3 or images.shape[1] % 8 or images.shape[2] % 8:
@@ -155,10 +201,10 @@ class NetMatcher2D3D:
 
 
 def matcher_2d3d(matcher, model, thr: float | None = None, point_slots: int | None = None,
-                 max_batch: int = 4) -> NetMatcher2D3D:
-    """`NetMatcher2D3D(matcher, model, thr, point_slots, max_batch)`: the OnePose++ matcher as a
+                 max_batch: int = 4, select: MatchSelection | None = None) -> NetMatcher2D3D:
+    """`NetMatcher2D3D(matcher, model, thr, point_slots, max_batch, select)`: the OnePose++ matcher as a
     `Matcher2D3D`."""
-    return NetMatcher2D3D(matcher, model, thr, point_slots, max_batch)
+    return NetMatcher2D3D(matcher, model, thr, point_slots, max_batch, select)
 
 
 def check_features(matcher, model) -> None:
