@@ -16,6 +16,7 @@ from typing import Annotated, Literal
 
 from onepose_jax.cli._args import UsageError, check_weights, parse
 from onepose_jax.pose.estimate import EstimateConfig
+from onepose_jax.pose.lifted import LiftConfig
 from onepose_jax.pose.matchers import MatchSelection
 from tyro.conf import OmitArgPrefixes, Positional
 
@@ -55,6 +56,8 @@ class EstimateArgs:
     """the estimation settings"""
     select: Annotated[MatchSelection, OmitArgPrefixes] = MatchSelection()
     """which of the matcher's matches go on to PnP"""
+    lift: LiftConfig = LiftConfig()
+    """LoFTR's lifted matches (--matches loftr|both; LoFTR: --loftr-weights)"""
     no_pictures: bool = False
     """skip the box pictures and the success-rate curves"""
 
@@ -100,14 +103,19 @@ def run(argv: list[str]) -> int:
         from onepose_jax.eval.sift import sift_baseline
 
         methods["sift"] = sift_baseline(model, args.out / "sift_sfm", args.capture)
-    detector = None
+    detector, lifters = None, {}
+    if est.crop == "detect" or est.matches != "matcher":
+        loftr, _ = load_network("loftr", args.loftr_weights)
     if est.crop == "detect":
         from onepose_jax.pose.detect import DetectConfig, Detector, reference_views
 
-        loftr, _ = load_network("loftr", args.loftr_weights)
         detector = Detector(loftr, reference_views(model, DetectConfig().references, args.capture))
+    if est.matches != "matcher":
+        from onepose_jax.pose.lifted import LoftrLifter
+
+        lifters["ours"] = LoftrLifter(loftr, model, args.lift, args.capture)
     summaries = estimate_methods(methods, list(args.sequences), args.out, config, pictures=not args.no_pictures,
-                                 detector=detector)
+                                 detector=detector, lifters=lifters)
     for method, (summary, _) in summaries.items():
         print(f"{method}:\n{format_table(summary)}")
     print(f"wrote {args.out}")

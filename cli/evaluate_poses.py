@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 from onepose_jax.cli._args import UsageError, check_side, check_weights, parse
+from onepose_jax.pose.lifted import LiftConfig
 from onepose_jax.pose.matchers import MatchSelection
 from tyro.conf import OmitArgPrefixes, Positional, arg
 
@@ -54,6 +55,10 @@ class EvaluatePosesArgs:
     """keep PnP's pose (no refinement on its inliers)"""
     select: Annotated[MatchSelection, OmitArgPrefixes] = MatchSelection()
     """which of the matcher's matches go on to PnP"""
+    matches: Literal["matcher", "loftr", "both"] = "matcher"
+    """the 2D-3D matches PnP sees (`onepose estimate --matches`)"""
+    lift: LiftConfig = LiftConfig()
+    """LoFTR's lifted matches (--matches loftr|both)"""
     analyse: bool = False
     """also analyse every test frame (gt-box crops): the cause of each miss and the oracle figures (PnP on the
     correct matches only, without the refinement, on the coarse cells), into <out>/analysis.json and .md"""
@@ -94,13 +99,13 @@ def run(argv: list[str]) -> int:
 
         bundled = load_bundled("default")
         captures = [d for d, _ in render_objects(bundled, bundled.split("val"), args.out / "captures")]
-    config = EstimateConfig(crop=args.crop, refine=not args.no_refine,
+    config = EstimateConfig(crop=args.crop, refine=not args.no_refine, matches=args.matches,
                             pnp=PnPConfig(method=args.pnp, threshold_px=args.pnp_threshold))
     result = run_pose_eval(captures, args.out, net, loftr, config=config, side=side, sift=not args.no_sift,
-                           force=args.force, select=args.select, analyse=args.analyse)
+                           force=args.force, select=args.select, analyse=args.analyse, lift=args.lift)
     report = {"captures": [str(c) for c in captures], "crop": args.crop, "side": side, "pnp": args.pnp,
               "pnp_threshold": args.pnp_threshold, "refine": not args.no_refine,
-              "select": dataclasses.asdict(args.select),
+              "select": dataclasses.asdict(args.select), "matches": args.matches, "lift": dataclasses.asdict(args.lift),
               "weights": str(args.weights or "matcher_tiny (shipped)"), "points": result.points,
               "seconds": result.seconds,
               "mean_over_objects": {m: s.mean_over_objects for m, s in result.summaries.items()},

@@ -113,7 +113,7 @@ def draw_results(folder: Path, frames: list, sequences: dict[tuple[str, str], Pa
 
 def estimate_methods(methods: dict[str, Matcher2D3D | PerImage], sequences: list[Path], out: str | Path,
                      config: EstimateConfig | None = None, *, pictures: bool = True, detector=None,
-                     log=None) -> dict[str, Any]:
+                     log=None, lifters: dict[str, Any] | None = None) -> dict[str, Any]:
     """Every method (name -> `pose.matchers.Matcher2D3D`) on every query sequence, written and scored the same
     way.
 
@@ -122,7 +122,8 @@ def estimate_methods(methods: dict[str, Matcher2D3D | PerImage], sequences: list
     pictures (`draw_results`). With `pictures`, also `out/cm_degree_curve.png`: each method's k cm - k deg
     success rate (mean over objects) against k. With `config.crop == "detect"`, `detector` (a
     `pose.detect.Detector` of the model's reference views) finds the object in each sequence's full frames. A
-    sequence without true poses (no `poses_ba/`) gets its estimates written but is not scored. Returns
+    sequence without true poses (no `poses_ba/`) gets its estimates written but is not scored. lifters: method ->
+    its `pose.lifted.LoftrLifter` (where `config.matches` asks for LoFTR's lifted matches). Returns
     {method: (eval.report.Summary, its scored eval.report.FrameResults)} (methods with no scored frame are
     left out).
     """
@@ -142,10 +143,11 @@ def estimate_methods(methods: dict[str, Matcher2D3D | PerImage], sequences: list
         frames = []
         solved = total = 0
         for s in seqs.values():
+            lifter = (lifters or {}).get(method)
             if config.crop == "detect":
-                records = estimate_sequence_detect(match, s, detector, read_corners(s.parent), config)
+                records = estimate_sequence_detect(match, s, detector, read_corners(s.parent), config, lifter=lifter)
             else:
-                records = estimate_sequence(match, s, config)
+                records = estimate_sequence(match, s, config, lifter=lifter)
             write_estimates(folder, s.name, records)
             solved += sum(r.T_cam_obj is not None for r in records)
             total += len(records)
@@ -180,7 +182,8 @@ class PoseEval:
 def run_pose_eval(captures: Sequence[str | Path], out: str | Path, matcher, loftr, *,
                   config: EstimateConfig | None = None, side: int | None = None, sift: bool = True,
                   detector_config=None, force: bool = False, progress: bool = True,
-                  log: Callable[[str], None] | None = None, select=None, analyse: bool = False) -> PoseEval:
+                  log: Callable[[str], None] | None = None, select=None, analyse: bool = False,
+                  lift=None) -> PoseEval:
     """The pipeline of the module docstring. config: the estimation settings (default `EstimateConfig()`; its
     side, where set, must equal the models'); side: the side each object is reconstructed at (None:
     `config.side`, else the side `matcher` was trained at, `nets.pretrained.trained_side`); matcher: a
@@ -188,7 +191,8 @@ def run_pose_eval(captures: Sequence[str | Path], out: str | Path, matcher, loft
     `config.crop == "detect"`, `detector_config` a `pose.detect.DetectConfig`). `force` redoes every
     reconstruction; select: which of our matcher's matches go on to PnP (a `pose.matchers.MatchSelection`,
     default all); analyse: also run `eval.pose_analysis` on each test sequence (gt-box crops) into
-    `<out>/analysis.json` and `<out>/analysis.md`."""
+    `<out>/analysis.json` and `<out>/analysis.md`; lift: the `pose.lifted.LiftConfig` of LoFTR's lifted matches
+    (where `config.matches` asks for them)."""
     from onepose_jax.data.onepose import read_object
     from onepose_jax.eval import pictures as P
     from onepose_jax.eval.report import write_report
@@ -227,9 +231,14 @@ def run_pose_eval(captures: Sequence[str | Path], out: str | Path, matcher, loft
 
             dcfg = detector_config or DetectConfig()
             detector = Detector(loftr, reference_views(model, dcfg.references), dcfg)
+        lifters = {}
+        if config.matches != "matcher":
+            from onepose_jax.pose.lifted import LiftConfig, LoftrLifter
+
+            lifters["ours"] = LoftrLifter(loftr, model, lift or LiftConfig())
         t0 = time.perf_counter()
         scored = estimate_methods(methods, [seqs[-1]], out / "estimate" / cap.name, config, detector=detector,
-                                  log=lambda line, name=cap.name: log(f"{name}: {line}"))
+                                  log=lambda line, name=cap.name: log(f"{name}: {line}"), lifters=lifters)
         result.seconds[cap.name] = {"reconstruct": t_sfm, "estimate": time.perf_counter() - t0}
         result.points[cap.name] = model.num_points
         if analyse:

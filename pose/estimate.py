@@ -65,6 +65,10 @@ class EstimateConfig:
     """refine each solved pose on its inliers (off: keep PnP's pose)"""
     refine_config: Annotated[RefineConfig, tyro_suppress] = field(default_factory=RefineConfig)
     """the refinement's solve"""
+    matches: Literal["matcher", "loftr", "both"] = "matcher"
+    """the 2D-3D matches PnP sees: matcher = the 2D-3D matcher's (the reference's), loftr = LoFTR's matches against
+    the reference views nearest a first pose, lifted to the model's points (`pose.lifted`), both = the two
+    together"""
 
     def __post_init__(self) -> None:
         if self.side is not None:
@@ -73,6 +77,8 @@ class EstimateConfig:
             raise ValueError(f"crop must be 'gt-box' or 'detect', got {self.crop!r}")
         if self.batch < 1:
             raise ValueError(f"batch must be >= 1, got {self.batch}")
+        if self.matches not in ("matcher", "loftr", "both"):
+            raise ValueError(f"matches must be 'matcher', 'loftr' or 'both', got {self.matches!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -193,14 +199,38 @@ def _warm_refine(K: np.ndarray, config: RefineConfig) -> None:
     refine_padded(np.eye(4), X, x, K, config)
 
 
+def _with_lifted(pts: np.ndarray, pix: np.ndarray, image: np.ndarray, K: np.ndarray, config: EstimateConfig,
+                 lifter, T_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, float]:
+    """The frame's matches per `config.matches`: the matcher's, LoFTR's lifted ones (`pose.lifted.LoftrLifter`,
+    views picked by the matcher's own PnP pose, else `T_prev`), or both; and the seconds the lifting took."""
+    if config.matches == "matcher":
+        return pts, pix, 0.0
+    if lifter is None:
+        raise ValueError(f"matches {config.matches!r} needs a LoFTR lifter (pose.lifted.LoftrLifter)")
+    t0 = time.perf_counter()
+    first = ransac_pnp(pts, pix, K, config.pnp)
+    lp, lx = lifter(image, first.T_cam_obj if first.ok else T_prev)
+    if config.matches == "both":
+        lp, lx = np.concatenate([np.reshape(pts, (-1, 3)), lp]), np.concatenate([np.reshape(pix, (-1, 2)), lx])
+    return lp, lx, time.perf_counter() - t0
+
+
+def _timed(rec: FrameRecord, lift_seconds: float, config: EstimateConfig) -> FrameRecord:
+    if config.matches == "matcher":
+        return rec
+    return dataclasses.replace(rec, seconds={**rec.seconds, "lift": lift_seconds})
+
+
 def estimate_sequence(match: Matcher2D3D | PerImage, seq_dir: str | Path, config: EstimateConfig = EstimateConfig(), *,
-                      warmup: bool = True) -> list[FrameRecord]:
+                      warmup: bool = True, lifter=None) -> list[FrameRecord]:
     """Per-frame records of a query sequence (see the module docstring), the `color/` crops at the model's side
     (`resolve_side` of `match.side` and `config.side`).
 
     The matcher gets the frames `config.batch` at a time (`Matcher2D3D.batch`), and each frame's match seconds
     are its share of its batch's. With `warmup`, the matcher first runs once, untimed, on the first batch, and
-    the refinement once on a made-up frame (their compilation), so the seconds are steady-state ones.
+    the refinement once on a made-up frame (their compilation), so the seconds are steady-state ones. With
+    `config.matches` other than "matcher", `lifter` (a `pose.lifted.LoftrLifter`) adds LoFTR's lifted matches,
+    frame by frame (a frame without a first pose of its own takes the previous frame's).
     """
     match = as_matcher_2d3d(match)
     side = resolve_side(getattr(match, "side", None), config.side)
@@ -211,17 +241,26 @@ def estimate_sequence(match: Matcher2D3D | PerImage, seq_dir: str | Path, config
     images = np.stack([v.image for v in views]) if views else np.zeros((0, side, side), np.float32)
     if warmup and len(images):
         match.batch(images[:config.batch])
+        if lifter is not None and config.matches != "matcher":
+            lifter(images[0], None)
     for start in range(0, len(images), config.batch):
         chunk = images[start:start + config.batch]
         t0 = time.perf_counter()
         found = match.batch(chunk)
         share = (time.perf_counter() - t0) / len(chunk)
         matches += [(p, x, share) for p, x in found]
-    return [solve_frame(v.name, p, x, v.K, config, sec) for v, (p, x, sec) in zip(views, matches, strict=True)]
+    records, T_prev = [], None
+    for v, (p, x, sec) in zip(views, matches, strict=True):
+        p, x, lift_s = _with_lifted(p, x, v.image, v.K, config, lifter, T_prev)
+        rec = _timed(solve_frame(v.name, p, x, v.K, config, sec), lift_s, config)
+        records.append(rec)
+        T_prev = rec.T_cam_obj if rec.T_cam_obj is not None else T_prev
+    return records
 
 
 def estimate_sequence_detect(match: Matcher2D3D | PerImage, seq_dir: str | Path, detector, corners_obj: np.ndarray,
-                             config: EstimateConfig = EstimateConfig(), *, warmup: bool = True) -> list[FrameRecord]:
+                             config: EstimateConfig = EstimateConfig(), *, warmup: bool = True,
+                             lifter=None) -> list[FrameRecord]:
     """Per-frame records of a query sequence found without ground truth (`--crop detect`, `pose.detect`): the
     full frames of `color_full/` with `intrin/`, the first frame (and any after a frame without a pose or with
     fewer PnP inliers than `detector.config.redetect_inliers`) placed by `detector` (a `pose.detect.Detector`),
@@ -276,7 +315,9 @@ def estimate_sequence_detect(match: Matcher2D3D | PerImage, seq_dir: str | Path,
         image, K = crop(frame, box, K_full[i])
         t1 = time.perf_counter()
         pts3d, pts2d = match(image)
-        rec = solve_frame(name, pts3d, pts2d, K, config, time.perf_counter() - t1)
+        t_match = time.perf_counter() - t1
+        pts3d, pts2d, lift_s = _with_lifted(pts3d, pts2d, image, K, config, lifter, T_prev)
+        rec = _timed(solve_frame(name, pts3d, pts2d, K, config, t_match), lift_s, config)
         rec = dataclasses.replace(rec, seconds={"crop": t1 - t0, **rec.seconds}, crop=how,
                                   box=tuple(int(v) for v in box))
         records.append(rec)

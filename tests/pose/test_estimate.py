@@ -287,3 +287,47 @@ def test_the_refinement_compiles_once_per_config():
 
     assert E._refine_program(RefineConfig()) is E._refine_program(RefineConfig())
     assert E._refine_program(RefineConfig(max_steps=5)) is not E._refine_program(RefineConfig())
+
+
+def test_lifting_maps_a_reference_pixel_to_its_tracks_point(model_dir):
+    """Every observation of the model, at the model's side, lifts to its own point (or to a point observed at
+    the same pixel of that view); a pixel far from every observation lifts to none."""
+    from onepose_jax.data.crop import resize_map
+    from onepose_jax.pose.lifted import ReferenceViews
+    from onepose_jax.sfm.object_model import ObjectModel
+
+    model = ObjectModel.load(model_dir / "object_model")
+    views = ReferenceViews(model)
+    assert len(views) == len(model.frames) and views.images.shape[1:] == (128, 128)
+    obs_point = model.obs_point()
+    r = 128 / 128
+    for f in range(len(views)):
+        rows = model.obs_frame == f
+        xy = model.obs_xy[rows] @ resize_map(r)[:2, :2].T + resize_map(r)[:2, 2]
+        got = views.lift(f, xy, 0.5)
+        same = [set(obs_point[rows][np.all(model.obs_xy[rows] == model.obs_xy[rows][i], axis=1)])
+                for i in range(rows.sum())]
+        assert all(g in s for g, s in zip(got.tolist(), same, strict=True))
+    assert (views.lift(0, np.array([[-50.0, -50.0]]), 2.0) == -1).all()
+    near = views.nearest(views.T_cam_obj[2], 2)
+    assert near[0] == 2 and len(near) == 2 and len(views.nearest(None, 3)) == 3
+
+
+@pytest.mark.slow
+def test_lifted_loftr_matches_fit_the_reference_pose(capture, model_dir):
+    """A reference image as its own query: LoFTR against the nearest view (itself) lifts about every observation
+    of that view to its point, and the lifted points project near their query pixels under the view's pose."""
+    from onepose_jax.eval.match_2d3d import reprojection_errors
+    from onepose_jax.nets.pretrained import load_loftr
+    from onepose_jax.pose.lifted import LiftConfig, LoftrLifter
+    from onepose_jax.sfm.object_model import ObjectModel
+
+    model = ObjectModel.load(model_dir / "object_model")
+    from onepose_jax.data.onepose import read_sequence
+
+    lifter = LoftrLifter(load_loftr()[0], model, LiftConfig(views=1, radius_px=4.0))
+    seq = read_sequence(capture / model.frames[0].split("/")[0])
+    pts, pix = lifter(lifter.views.images[0], lifter.views.T_cam_obj[0])
+    assert len(pts) >= 0.8 * (model.obs_frame == 0).sum() > 0
+    err = reprojection_errors(pts, pix, seq.K_crop[0], lifter.views.T_cam_obj[0])
+    assert np.median(err) < 3.0, np.median(err)
