@@ -42,11 +42,12 @@ class EstimateArgs:
     """sift: also estimate with the SIFT 2D-3D baseline (a SIFT SfM of the model's own reference images)"""
     thr: float | None = None
     """coarse match threshold (None: the checkpoint's)"""
-    pnp: Literal["reference", "colmap", "magsac"] = "reference"
-    """the PnP solver (`ops.pnp`): reference = the reference's EPnP-RANSAC, colmap = COLMAP's P3P LO-RANSAC with
-    refinement, magsac = OpenCV's USAC MAGSAC++ with an SQPnP refit"""
-    pnp_threshold: float = 3.3
-    """PnP-RANSAC reprojection threshold in pixels of the query crop (the reference's 3.3 / 8 / 5)"""
+    pnp: Literal["reference", "colmap", "magsac"] = "colmap"
+    """the PnP solver (`ops.pnp`): colmap = COLMAP's P3P LO-RANSAC with refinement (the default, chosen on
+    validation), reference = the reference's EPnP-RANSAC, magsac = OpenCV's USAC MAGSAC++ with an SQPnP refit"""
+    pnp_threshold: float = 5.0
+    """PnP-RANSAC reprojection threshold in pixels of the query crop (chosen on validation; the reference's EPnP:
+    3.3 / 8 / 5)"""
     loftr_weights: Path | None = None
     """LoFTR checkpoint of the detector (--crop detect; None: the shipped loftr_sfm_tiny)"""
     capture: Path | None = None

@@ -47,10 +47,10 @@ class EvaluatePosesArgs:
     matcher was trained at, 256 for the shipped one)"""
     crop: Literal["gt-box", "detect"] = "gt-box"
     """how the query crops are found (`onepose estimate --crop`)"""
-    pnp: Literal["reference", "colmap", "magsac"] = "reference"
+    pnp: Literal["reference", "colmap", "magsac"] = "colmap"
     """the PnP solver (`onepose estimate --pnp`)"""
-    pnp_threshold: float = 3.3
-    """PnP-RANSAC reprojection threshold in pixels of the query crop"""
+    pnp_threshold: float = 5.0
+    """PnP-RANSAC reprojection threshold in pixels of the query crop (chosen on validation)"""
     no_refine: bool = False
     """keep PnP's pose (no refinement on its inliers)"""
     select: Annotated[MatchSelection, OmitArgPrefixes] = MatchSelection()

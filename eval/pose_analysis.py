@@ -5,7 +5,8 @@ For each gt-box query frame of a sequence with true poses, the matcher's matches
 pose (a match is correct when its point projects within the PnP threshold of its pixel) and solved four ways
 with the same PnP settings:
 
-- as estimated (`pose.estimate.solve_frame` with the configured refinement);
+- as estimated (`pose.estimate.solve_frame` with the configured refinement, the matches found in the same
+  batches as `pose.estimate.estimate_sequence` finds them);
 - without the refinement (PnP's own pose: the refinement's ablation);
 - on the correct matches only (the ceiling under perfect outlier rejection: what the matches allow);
 - with the coarse cells' positions in place of the fine stage's (the fine stage's ablation, where the matcher is
@@ -79,9 +80,12 @@ def analyse_sequence(match: Matcher2D3D | PerImage, seq_dir: str | Path, config:
     side = resolve_side(getattr(match, "side", None), config.side)
     cm, deg = success
     no_refine = dataclasses.replace(config, refine=False)
+    views = list(query_views(seq_dir, side))
+    found = []  # in batches, as `pose.estimate.estimate_sequence` matches (so "estimated" is its result)
+    for start in range(0, len(views), config.batch):
+        found += match.batch(np.stack([v.image for v in views[start:start + config.batch]]))
     rows = []
-    for view in query_views(seq_dir, side):
-        pts, pix = match(view.image)
+    for view, (pts, pix) in zip(views, found, strict=True):
         correct = reprojection_errors(pts, pix, view.K, view.T_cam_obj) < config.pnp.threshold_px
         est = solve_frame(view.name, pts, pix, view.K, config, 0.0)
         pnp_only = solve_frame(view.name, pts, pix, view.K, no_refine, 0.0)

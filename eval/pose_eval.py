@@ -246,7 +246,9 @@ def run_pose_eval(captures: Sequence[str | Path], out: str | Path, matcher, loft
             from onepose_jax.pose.matchers import MatchSelection
 
             at_coarse = dataclasses.replace(select or MatchSelection(), keypoints="coarse")
-            rows = analyse_sequence(methods["ours"], seqs[-1], dataclasses.replace(config, crop="gt-box"),
+            # the 2D-3D matcher's own matches (LoFTR's lifted ones are not analysed)
+            rows = analyse_sequence(methods["ours"], seqs[-1],
+                                    dataclasses.replace(config, crop="gt-box", matches="matcher"),
                                     coarse=matcher_2d3d(matcher, model, max_batch=config.batch, select=at_coarse))
             result.analysis[cap.name] = {**summarize_analysis(rows), "per_frame": rows}
         for method, (_, frs) in scored.items():

@@ -42,13 +42,18 @@ from onepose_jax.pose.query import query_views
 from tyro.conf import Suppress as tyro_suppress
 from tyro.conf import arg as tyro_arg
 
+#: the PnP of pose estimation, chosen on the validation objects (docs/pose.md, "PnP and match choice"): COLMAP's
+#: P3P LO-RANSAC with refinement at 5 px of the query crop (the reference's EPnP at 3.3 px is
+#: `PnPConfig(method="reference")`, `--pnp reference --pnp-threshold 3.3`)
+ESTIMATE_PNP = PnPConfig(method="colmap", threshold_px=5.0)
+
 
 @dataclass(frozen=True)
 class EstimateConfig:
     """The estimation settings; `onepose estimate` takes its `--side`, `--batch`, `--crop` and `--no-refine` from
-    these fields. pnp: the PnP-RANSAC settings (the reference's threshold is 3.3 px on OnePose data, 8 px on
-    OnePose_LowTexture, `ops.pnp.PNP_THRESHOLDS`; the command's `--pnp-threshold`); refine_config: the
-    refinement's solve."""
+    these fields. pnp: the PnP-RANSAC settings (default `ESTIMATE_PNP`; the reference's EPnP threshold is
+    3.3 px on OnePose data, 8 px on OnePose_LowTexture, `ops.pnp.PNP_THRESHOLDS`; the command's `--pnp` and
+    `--pnp-threshold`); refine_config: the refinement's solve."""
 
     side: Annotated[int | None, tyro_arg(aliases=("--size",))] = None
     """side of the query crops the matcher sees (None: the object model's own, the side it was built at; another
@@ -59,7 +64,7 @@ class EstimateConfig:
     """gt-box: the `color/` crops of the true pose (the reference's protocol); detect: the full frames of
     `color_full/` with `intrin/`, the object found by matching reference views with LoFTR, then tracked by the
     previous pose (no true pose needed)"""
-    pnp: Annotated[PnPConfig, tyro_suppress] = field(default_factory=PnPConfig)
+    pnp: Annotated[PnPConfig, tyro_suppress] = ESTIMATE_PNP
     """the PnP-RANSAC settings"""
     refine: bool = True
     """refine each solved pose on its inliers (off: keep PnP's pose)"""

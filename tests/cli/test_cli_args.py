@@ -70,7 +70,11 @@ def test_estimate_flags():
     assert estimate.parse_args("M S --size 192 --crop detect".split()).estimate == EstimateConfig(side=192,
                                                                                                crop="detect")
     d = estimate.parse_args(["M", "S"])
-    assert d.weights is None and d.baseline == "none" and d.pnp_threshold == 3.3 and d.estimate == EstimateConfig()
+    assert d.weights is None and d.baseline == "none" and d.estimate == EstimateConfig()
+    from onepose_jax.ops.pnp import PnPConfig
+    from onepose_jax.pose.estimate import ESTIMATE_PNP
+
+    assert PnPConfig(method=d.pnp, threshold_px=d.pnp_threshold) == ESTIMATE_PNP == EstimateConfig().pnp
     assert not d.no_pictures and d.capture is None
 
 

@@ -132,3 +132,21 @@ def test_field_checks_name_the_config_and_the_field():
     for bad in (60, 8):
         with pytest.raises(ValueError, match=rf"Sized.size must be a multiple of 8 and >= 16, got {bad}"):
             require_image_side(Sized(size=bad))
+
+
+@pytest.mark.parametrize("mask, mode", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
+def test_atomic_writes_honour_the_umask(tmp_path, mask, mode):
+    """Files come out as open() would make them (not mkstemp's 0600), so others can read shared results."""
+    import os
+    import stat
+
+    from onepose_jax.ops.files import atomic_write_bytes, atomic_write_text
+
+    old = os.umask(mask)
+    try:
+        atomic_write_bytes(tmp_path / "a.bin", b"x")
+        atomic_write_text(tmp_path / "b.txt", "y")
+    finally:
+        os.umask(old)
+    for name in ("a.bin", "b.txt"):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == mode, (name, oct(mode))
