@@ -18,10 +18,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
 
-from onepose_jax.cli._args import UsageError, check_side, check_weights, parse
+from onepose_jax.cli._args import UsageError, check_weights, parse
+from onepose_jax.pose.estimate import EstimateConfig
 from onepose_jax.pose.lifted import LiftConfig
 from onepose_jax.pose.matchers import MatchSelection
-from tyro.conf import OmitArgPrefixes, Positional, arg
+from tyro.conf import OmitArgPrefixes, Positional
 
 COMMAND = "evaluate-poses"
 HELP = "held-out 6-DoF pose figures over several objects (reconstruct + estimate), ours beside SIFT"
@@ -42,21 +43,17 @@ class EvaluatePosesArgs:
     """2D-3D matcher checkpoint folder (None: the shipped matcher_tiny)"""
     loftr_weights: Path | None = None
     """LoFTR checkpoint of the SfM and the detector (None: the shipped loftr_sfm_tiny)"""
-    side: Annotated[int | None, arg(aliases=("--size",))] = None
-    """side the reference and query crops are matched at, a multiple of 8 and >= 64 (None: the side the 2D-3D
-    matcher was trained at, 256 for the shipped one)"""
-    crop: Literal["gt-box", "detect"] = "gt-box"
-    """how the query crops are found (`onepose estimate --crop`)"""
+    estimate: Annotated[EstimateConfig, OmitArgPrefixes] = EstimateConfig()
+    """the estimation settings (`onepose estimate`'s); here --side is also the side each object is reconstructed
+    at (None: the side the 2D-3D matcher was trained at, 256 for the shipped one)"""
+    thr: float | None = None
+    """the matcher's coarse match threshold (None: the checkpoint's)"""
     pnp: Literal["reference", "colmap", "magsac"] = "colmap"
     """the PnP solver (`onepose estimate --pnp`)"""
     pnp_threshold: float = 5.0
     """PnP-RANSAC reprojection threshold in pixels of the query crop (chosen on validation)"""
-    no_refine: bool = False
-    """keep PnP's pose (no refinement on its inliers)"""
     select: Annotated[MatchSelection, OmitArgPrefixes] = MatchSelection()
     """which of the matcher's matches go on to PnP"""
-    matches: Literal["matcher", "loftr", "both"] = "matcher"
-    """the 2D-3D matches PnP sees (`onepose estimate --matches`)"""
     lift: LiftConfig = LiftConfig()
     """LoFTR's lifted matches (--matches loftr|both)"""
     analyse: bool = False
@@ -74,9 +71,10 @@ def parse_args(argv: list[str]) -> EvaluatePosesArgs:
 
 def run(argv: list[str]) -> int:
     args = parse_args(argv)
-    check_side(args.side)
     if not args.pnp_threshold > 0:
         raise UsageError(f"--pnp-threshold must be > 0, got {args.pnp_threshold}")
+    if args.thr is not None and not 0 <= args.thr <= 1:
+        raise UsageError(f"--thr must be in [0, 1], got {args.thr}")
     check_weights(args.weights)
     check_weights(args.loftr_weights)
     for c in args.captures:
@@ -86,26 +84,24 @@ def run(argv: list[str]) -> int:
     from onepose_jax.eval.pose_eval import run_pose_eval
     from onepose_jax.eval.report import format_table, methods_table
     from onepose_jax.nets.pretrained import load_network, trained_side
-    from onepose_jax.ops.files import atomic_write_text
+    from onepose_jax.ops.files import atomic_write_text, encode_config
     from onepose_jax.ops.pnp import PnPConfig
-    from onepose_jax.pose.estimate import EstimateConfig
 
     loftr, _ = load_network("loftr", args.loftr_weights)  # before rendering: a bad checkpoint fails fast
     net, _ = load_network("matcher", args.weights)
-    side = args.side or trained_side(args.weights)
+    side = args.estimate.side or trained_side(args.weights)
     captures = list(args.captures)
     if not captures:
         from onepose_jax.data.synth import load_bundled
 
         bundled = load_bundled("default")
         captures = [d for d, _ in render_objects(bundled, bundled.split("val"), args.out / "captures")]
-    config = EstimateConfig(crop=args.crop, refine=not args.no_refine, matches=args.matches,
-                            pnp=PnPConfig(method=args.pnp, threshold_px=args.pnp_threshold))
+    config = dataclasses.replace(args.estimate, pnp=PnPConfig(method=args.pnp, threshold_px=args.pnp_threshold))
     result = run_pose_eval(captures, args.out, net, loftr, config=config, side=side, sift=not args.no_sift,
-                           force=args.force, select=args.select, analyse=args.analyse, lift=args.lift)
-    report = {"captures": [str(c) for c in captures], "crop": args.crop, "side": side, "pnp": args.pnp,
-              "pnp_threshold": args.pnp_threshold, "refine": not args.no_refine,
-              "select": dataclasses.asdict(args.select), "matches": args.matches, "lift": dataclasses.asdict(args.lift),
+                           force=args.force, select=args.select, analyse=args.analyse, lift=args.lift,
+                           thr=args.thr)
+    report = {"captures": [str(c) for c in captures], "side": side, "estimate": encode_config(config),
+              "thr": args.thr, "select": dataclasses.asdict(args.select), "lift": dataclasses.asdict(args.lift),
               "weights": str(args.weights or "matcher_tiny (shipped)"), "points": result.points,
               "seconds": result.seconds,
               "mean_over_objects": {m: s.mean_over_objects for m, s in result.summaries.items()},

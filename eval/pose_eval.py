@@ -183,7 +183,7 @@ def run_pose_eval(captures: Sequence[str | Path], out: str | Path, matcher, loft
                   config: EstimateConfig | None = None, side: int | None = None, sift: bool = True,
                   detector_config=None, force: bool = False, progress: bool = True,
                   log: Callable[[str], None] | None = None, select=None, analyse: bool = False,
-                  lift=None) -> PoseEval:
+                  lift=None, thr: float | None = None) -> PoseEval:
     """The pipeline of the module docstring. config: the estimation settings (default `EstimateConfig()`; its
     side, where set, must equal the models'); side: the side each object is reconstructed at (None:
     `config.side`, else the side `matcher` was trained at, `nets.pretrained.trained_side`); matcher: a
@@ -192,7 +192,7 @@ def run_pose_eval(captures: Sequence[str | Path], out: str | Path, matcher, loft
     reconstruction; select: which of our matcher's matches go on to PnP (a `pose.matchers.MatchSelection`,
     default all); analyse: also run `eval.pose_analysis` on each test sequence (gt-box crops) into
     `<out>/analysis.json` and `<out>/analysis.md`; lift: the `pose.lifted.LiftConfig` of LoFTR's lifted matches
-    (where `config.matches` asks for them)."""
+    (where `config.matches` asks for them); thr: the matcher's coarse threshold (None: its config's)."""
     from onepose_jax.data.onepose import read_object
     from onepose_jax.eval import pictures as P
     from onepose_jax.eval.report import write_report
@@ -221,7 +221,7 @@ def run_pose_eval(captures: Sequence[str | Path], out: str | Path, matcher, loft
         t_sfm = time.perf_counter() - t0
         log(f"{cap.name}: object model of {report['frames']} reference views at {model.side} px, "
             f"{model.num_points} points ({t_sfm:.1f} s)")
-        methods: dict[str, Matcher2D3D] = {"ours": matcher_2d3d(matcher, model, max_batch=config.batch,
+        methods: dict[str, Matcher2D3D] = {"ours": matcher_2d3d(matcher, model, thr, max_batch=config.batch,
                                                                 select=select)}
         if sift:
             methods["sift"] = sift_baseline(model, out / "estimate" / cap.name / "sift_sfm")
@@ -249,7 +249,8 @@ def run_pose_eval(captures: Sequence[str | Path], out: str | Path, matcher, loft
             # the 2D-3D matcher's own matches (LoFTR's lifted ones are not analysed)
             rows = analyse_sequence(methods["ours"], seqs[-1],
                                     dataclasses.replace(config, crop="gt-box", matches="matcher"),
-                                    coarse=matcher_2d3d(matcher, model, max_batch=config.batch, select=at_coarse))
+                                    coarse=matcher_2d3d(matcher, model, thr, max_batch=config.batch,
+                                                        select=at_coarse))
             result.analysis[cap.name] = {**summarize_analysis(rows), "per_frame": rows}
         for method, (_, frs) in scored.items():
             frames.setdefault(method, []).extend(frs)

@@ -156,12 +156,12 @@ def test_pose_bench_runs_our_weights_in_the_reference_with_the_same_matches(tmp_
     render_capture(spec, tmp_path / "cap", seed=2, config=cfg)
     rng = np.random.default_rng(0)
     n = 300
-    model = SimpleNamespace(points=rng.uniform(-0.05, 0.05, (n, 3)), num_points=n,
+    model = SimpleNamespace(points=rng.uniform(-0.05, 0.05, (n, 3)), num_points=n, side=128,
                             desc_coarse=rng.standard_normal((n, 96)), desc_fine=rng.standard_normal((n, 32)))
     net = OnePosePlusMatcher(dataclasses.replace(MATCHER_TINY, match_coarse=dataclasses.replace(
         MATCHER_TINY.match_coarse, thr=0.0)), rngs=nnx.Rngs(0))
     net.eval()
-    out = bench_pose(REFERENCE_REPO, net, model, tmp_path / "cap" / "cereal-2", frames=1, size=128,
+    out = bench_pose(REFERENCE_REPO, net, model, tmp_path / "cap" / "cereal-2", frames=1,
                      settings=BenchSettings(repeats=1, warmup=0, stages=True), log=lambda s: None)
     [row] = out["frames"]
     a = row["agreement"]

@@ -109,13 +109,20 @@ def test_demo_flags():
 def test_evaluate_poses_flags():
     from onepose_jax.cli import evaluate_poses
 
+    from onepose_jax.pose.estimate import EstimateConfig
+    from onepose_jax.pose.lifted import LiftConfig
+    from onepose_jax.pose.matchers import MatchSelection
+
     a = evaluate_poses.parse_args("C1 C2 --out O --weights W --loftr-weights L --side 128 --crop detect --no-sift "
-                                  "--force".split())
-    assert a == evaluate_poses.EvaluatePosesArgs(captures=(Path("C1"), Path("C2")), out=Path("O"), weights=Path("W"),
-                                                 loftr_weights=Path("L"), side=128, crop="detect", no_sift=True,
-                                                 force=True)
+                                  "--force --no-refine --matches both --pnp reference --pnp-threshold 3.3 --thr 0.2 "
+                                  "--top-k 40 --lift.views 5 --analyse".split())
+    assert a == evaluate_poses.EvaluatePosesArgs(
+        captures=(Path("C1"), Path("C2")), out=Path("O"), weights=Path("W"), loftr_weights=Path("L"), no_sift=True,
+        force=True, estimate=EstimateConfig(side=128, crop="detect", refine=False, matches="both"), thr=0.2,
+        pnp="reference", pnp_threshold=3.3, select=MatchSelection(top_k=40), lift=LiftConfig(views=5), analyse=True)
     d = evaluate_poses.parse_args([])
-    assert d.captures == () and d.crop == "gt-box" and d.side is None and not d.no_sift
+    assert d.captures == () and d.estimate == EstimateConfig() and not d.no_sift and d.thr is None
+    assert evaluate_poses.parse_args(["--size", "192"]).estimate.side == 192  # the old name, an alias
 
 
 def test_bench_flags():
