@@ -95,3 +95,9 @@ def check_weights(path: Path | None) -> None:
         kind = "not a folder" if path.exists() else "no such checkpoint folder"
         raise FileNotFoundError(f"{path}: {kind} (give a folder written by `onepose convert` or `onepose train "
                                 "export`, or leave --weights out for the shipped weights)")
+
+
+def check_out(path: Path, flag: str = "--out") -> None:
+    """Fail before any work where an output folder is an existing file (the results would be lost at the end)."""
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"{flag} {path} is a file, not a folder")

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
 
-from onepose_jax.cli._args import UsageError, check_side, check_weights, parse
+from onepose_jax.cli._args import UsageError, check_out, check_side, check_weights, parse
 from tyro.conf import arg
 
 COMMAND = "demo"
@@ -74,6 +74,7 @@ def _pick_object(name: str):
 def run(argv: list[str]) -> int:
     args = parse_args(argv)
     check_side(args.side)
+    check_out(args.out)
     check_weights(args.weights)
     check_weights(args.loftr_weights)
     bundled, obj = _pick_object(args.object)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
 
-from onepose_jax.cli._args import UsageError, check_weights, parse
+from onepose_jax.cli._args import UsageError, check_out, check_weights, parse
 from onepose_jax.pose.estimate import EstimateConfig
 from onepose_jax.pose.lifted import LiftConfig
 from onepose_jax.pose.matchers import MatchSelection
@@ -72,6 +72,7 @@ def run(argv: list[str]) -> int:
     if not args.sequences:
         raise UsageError("name at least one query sequence folder")
     est = args.estimate
+    check_out(args.out)
     if not args.pnp_threshold > 0:  # nan too
         raise UsageError(f"--pnp-threshold must be > 0, got {args.pnp_threshold}")
     if args.thr is not None and not 0 <= args.thr <= 1:

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
 
-from onepose_jax.cli._args import UsageError, check_side, check_weights, parse
+from onepose_jax.cli._args import UsageError, check_out, check_side, check_weights, parse
 from tyro.conf import arg
 
 COMMAND = "evaluate"
@@ -59,6 +59,9 @@ def check(args: EvaluateArgs) -> None:
     """The command line's checks that need no heavy import (UsageError / FileNotFoundError / CaptureError):
     the flags, then every capture frame (decoded, sizes and poses checked)."""
     check_side(args.side, minimum=8)
+    check_out(args.out)
+    if args.rendered == 0 and args.homography == 0 and args.no_stereo:
+        raise UsageError("nothing to evaluate: --rendered 0, --homography 0 and --no-stereo leave no pair")
     for name in ("rendered", "homography"):
         if getattr(args, name) < 0:
             raise UsageError(f"--{name} must be >= 0, got {getattr(args, name)}")

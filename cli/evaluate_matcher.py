@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
 
-from onepose_jax.cli._args import UsageError, check_side, check_weights, parse
+from onepose_jax.cli._args import UsageError, check_out, check_side, check_weights, parse
 from tyro.conf import Positional, arg
 
 COMMAND = "evaluate-matcher"
@@ -53,6 +53,7 @@ def run(argv: list[str]) -> int:
         raise UsageError(f"--models names {len(args.models)} object models for {len(args.captures)} captures: "
                          "give one per capture, in the same order")
     check_side(args.side)
+    check_out(args.out)
     check_weights(args.weights)
     for m in args.models:
         if not m.is_dir():

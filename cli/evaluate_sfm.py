@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
 
-from onepose_jax.cli._args import UsageError, check_side, check_weights, parse
+from onepose_jax.cli._args import UsageError, check_out, check_side, check_weights, parse
 from onepose_jax.sfm.config import ReconstructConfig
 from tyro.conf import OmitArgPrefixes, Positional
 
@@ -44,6 +44,7 @@ class EvaluateSfmArgs:
 def run(argv: list[str]) -> int:
     args = parse(EvaluateSfmArgs, argv, prog="onepose evaluate-sfm")
     check_side(args.crop_size, "--crop-size")
+    check_out(args.out)
     check_weights(args.weights)
     import dataclasses
 

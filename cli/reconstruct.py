@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
 
-from onepose_jax.cli._args import UsageError, check_weights, parse
+from onepose_jax.cli._args import check_out, check_weights, parse
 from onepose_jax.sfm.config import ReconstructConfig
 from tyro.conf import OmitArgPrefixes, Positional
 
@@ -57,8 +57,7 @@ def run(argv: list[str]) -> int:
     args = parse_args(argv)
     if not (args.capture / "box3d_corners.txt").is_file():
         raise FileNotFoundError(f"{args.capture}: not an object folder of the OnePose layout (no box3d_corners.txt)")
-    if args.out.exists() and not args.out.is_dir():
-        raise UsageError(f"--out {args.out} is a file")
+    check_out(args.out)
     check_weights(args.weights)
     check_weights(args.matcher_weights)
     from onepose_jax.nets.checkpoint import checkpoint_sha256

@@ -8,7 +8,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Annotated, Literal
 
-from onepose_jax.cli._args import UsageError, parse
+from onepose_jax.cli._args import UsageError, check_out, parse
 from tyro.conf import arg
 
 COMMAND = "render"
@@ -119,6 +119,7 @@ def run(argv: list[str]) -> int:
         raise UsageError(f"--move must be in [0, 90] degrees, got {args.move}")
     if args.move and not args.relight:
         raise UsageError("--move moves the cameras of re-renders: give --relight K too")
+    check_out(args.out)
     from onepose_jax.data.synth import load_bundled, render_set
 
     bundle = load_bundled(args.set)

@@ -108,7 +108,6 @@ def test_demo_flags():
 
 def test_evaluate_poses_flags():
     from onepose_jax.cli import evaluate_poses
-
     from onepose_jax.pose.estimate import EstimateConfig
     from onepose_jax.pose.lifted import LiftConfig
     from onepose_jax.pose.matchers import MatchSelection
@@ -203,7 +202,17 @@ def _bad_inputs(tmp: Path) -> list[tuple[list[str], int, str]]:
     (tmp / "empty.json").write_text("")
     (tmp / "bad.json").write_text("{not json")
     (tmp / "list.json").write_text("[1, 2]")
+    (tmp / "afile").write_text("")
+    afile = str(tmp / "afile")
     return [
+        (["estimate", str(tmp), str(tmp), "--out", afile], 2, "--out " + afile + " is a file"),
+        (["evaluate-poses", "--out", afile], 2, "is a file, not a folder"),
+        (["demo", "--out", afile], 2, "is a file, not a folder"),
+        (["render", "--out", afile], 2, "is a file, not a folder"),
+        (["reconstruct", str(tmp), "--out", afile], 1, "no box3d_corners.txt"),  # the capture is checked first
+        (["evaluate", "--out", afile], 2, "is a file, not a folder"),
+        (["evaluate", "--rendered", "0", "--homography", "0", "--no-stereo", "--out", str(tmp / "e")], 2,
+         "nothing to evaluate"),
         (["report", str(tmp / "missing.json")], 1, "missing.json"),
         (["report", str(tmp / "bad.json")], 1, "bad.json: not a results JSON"),
         (["report", str(tmp / "empty.json")], 1, "empty.json: not a results JSON"),
