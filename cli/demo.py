@@ -86,13 +86,13 @@ def run(argv: list[str]) -> int:
     from onepose_jax.eval.match_eval import render_objects
     from onepose_jax.eval.pose_eval import run_pose_eval
     from onepose_jax.eval.report import methods_table
-    from onepose_jax.nets.pretrained import load_network, trained_side
+    from onepose_jax.nets.pretrained import build_side, load_network
     from onepose_jax.ops.files import atomic_write_text
 
     t_start = time.perf_counter()
     loftr, _ = load_network("loftr", args.loftr_weights)  # before rendering: a bad checkpoint fails fast
     net, _ = load_network("matcher", args.weights)
-    side = args.side or trained_side(args.weights)
+    side = build_side(args.side, args.weights)
     out = args.out
     [(obj_dir, t_render)] = render_objects(bundled, [obj], out / "capture", reuse=False)
     seqs = read_object(obj_dir).sequence_dirs

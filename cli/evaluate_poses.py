@@ -84,13 +84,13 @@ def run(argv: list[str]) -> int:
     from onepose_jax.eval.match_eval import render_objects
     from onepose_jax.eval.pose_eval import run_pose_eval
     from onepose_jax.eval.report import format_table, methods_table
-    from onepose_jax.nets.pretrained import load_network, trained_side
+    from onepose_jax.nets.pretrained import build_side, load_network
     from onepose_jax.ops.files import atomic_write_text, encode_config
     from onepose_jax.ops.pnp import PnPConfig
 
     loftr, _ = load_network("loftr", args.loftr_weights)  # before rendering: a bad checkpoint fails fast
     net, _ = load_network("matcher", args.weights)
-    side = args.estimate.side or trained_side(args.weights)
+    side = build_side(args.estimate.side, args.weights)
     captures = list(args.captures)
     if not captures:
         from onepose_jax.data.synth import load_bundled

@@ -61,10 +61,10 @@ def run(argv: list[str]) -> int:
     check_weights(args.weights)
     check_weights(args.matcher_weights)
     from onepose_jax.nets.checkpoint import checkpoint_sha256
-    from onepose_jax.nets.pretrained import load_network, trained_side, weights_path
+    from onepose_jax.nets.pretrained import build_side, load_network, weights_path
     from onepose_jax.sfm.reconstruct import read_capture, reconstruct
 
-    config = dataclasses.replace(args.sfm, side=args.sfm.side or trained_side(args.matcher_weights))
+    config = dataclasses.replace(args.sfm, side=build_side(args.sfm.side, args.matcher_weights))
     read_capture(args.capture, config)  # the capture is checked before a network loads
     model, _ = load_network("loftr", args.weights)
     folder = args.weights if args.weights is not None else weights_path("loftr_sfm_tiny")

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 from jaxtyping import Float
-from onepose_jax.ops.geometry import project, transform_points
+from onepose_jax.ops.geometry import reprojection_errors
 from onepose_jax.pose.matchers import Matcher2D3D, PerImage, matcher_2d3d, resolve_side
 
 
@@ -35,19 +35,6 @@ class Query2D3D:
     name: str = ""
 
 
-
-
-def reprojection_errors(points_obj: Float[np.ndarray, "k 3"], pixels: Float[np.ndarray, "k 2"],
-                        K: Float[np.ndarray, "3 3"], T_cam_obj: Float[np.ndarray, "4 4"]) -> Float[np.ndarray, " k"]:
-    """Pixel distance `[k]` between each point's projection under the true pose and its matched pixel;
-    infinite for a point at or behind the camera."""
-    points_obj = np.asarray(points_obj, np.float64).reshape(-1, 3)
-    pixels = np.asarray(pixels, np.float64).reshape(-1, 2)
-    if len(points_obj) != len(pixels):
-        raise ValueError(f"{len(points_obj)} matched points but {len(pixels)} matched pixels")
-    uv, z = project(np.asarray(K, np.float64), transform_points(np.asarray(T_cam_obj, np.float64), points_obj))
-    err = np.linalg.norm(uv - pixels, axis=-1)
-    return np.where(z > 0, err, np.inf)
 
 
 #: pixel radii of the error breakdown: 8 px is one coarse cell of the matcher (its coarse stage picked the

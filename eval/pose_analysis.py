@@ -22,7 +22,6 @@ matches that still misses: the matches' accuracy).
 
 from __future__ import annotations
 
-import dataclasses
 from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
@@ -39,12 +38,12 @@ CAUSES = ("too-few-matches", "too-few-correct", "degenerate", "no-consensus", "w
 VARIANTS = ("estimated", "no-refine", "correct-only", "coarse")
 
 
-def _succeeds(rec: FrameRecord, T_gt: np.ndarray, cm: float, deg: float) -> bool:
+def _succeeds(T: np.ndarray | None, T_gt: np.ndarray, cm: float, deg: float) -> bool:
     from onepose_jax.ops.geometry import pose_errors
 
-    if rec.T_cam_obj is None:
+    if T is None:
         return False
-    R_err, t_err = pose_errors(np.asarray(rec.T_cam_obj), T_gt)
+    R_err, t_err = pose_errors(np.asarray(T), T_gt)
     return bool(R_err < deg and t_err * 100 < cm)
 
 
@@ -72,14 +71,13 @@ def analyse_sequence(match: Matcher2D3D | PerImage, seq_dir: str | Path, config:
     inliers, inliers_correct (the share of PnP's inliers that are correct), cause (None where the frame
     succeeds) and, per variant of `VARIANTS`, whether it succeeds (`coarse` only where a coarse matcher is
     given). success: (cm, deg)."""
-    from onepose_jax.eval.match_2d3d import reprojection_errors
+    from onepose_jax.ops.geometry import reprojection_errors
     from onepose_jax.ops.pnp import ransac_pnp
 
     config = EstimateConfig() if config is None else config
     match = as_matcher_2d3d(match)
-    side = resolve_side(getattr(match, "side", None), config.side)
+    side = resolve_side(match.side, config.side)
     cm, deg = success
-    no_refine = dataclasses.replace(config, refine=False)
     views = list(query_views(seq_dir, side))
     found = []  # in batches, as `pose.estimate.estimate_sequence` matches (so "estimated" is its result)
     for start in range(0, len(views), config.batch):
@@ -87,19 +85,17 @@ def analyse_sequence(match: Matcher2D3D | PerImage, seq_dir: str | Path, config:
     rows = []
     for view, (pts, pix) in zip(views, found, strict=True):
         correct = reprojection_errors(pts, pix, view.K, view.T_cam_obj) < config.pnp.threshold_px
-        est = solve_frame(view.name, pts, pix, view.K, config, 0.0)
-        pnp_only = solve_frame(view.name, pts, pix, view.K, no_refine, 0.0)
+        pnp = ransac_pnp(pts, pix, view.K, config.pnp)  # one seeded solve: PnP's own pose, and the estimate's start
+        est = solve_frame(view.name, pts, pix, view.K, config, 0.0, pnp=pnp)
         oracle = solve_frame(view.name, pts[correct], pix[correct], view.K, config, 0.0)
-        ok = {"estimated": _succeeds(est, view.T_cam_obj, cm, deg),
-              "no-refine": _succeeds(pnp_only, view.T_cam_obj, cm, deg),
-              "correct-only": _succeeds(oracle, view.T_cam_obj, cm, deg)}
+        ok = {"estimated": _succeeds(est.T_cam_obj, view.T_cam_obj, cm, deg),
+              "no-refine": _succeeds(pnp.T_cam_obj, view.T_cam_obj, cm, deg),
+              "correct-only": _succeeds(oracle.T_cam_obj, view.T_cam_obj, cm, deg)}
         if coarse is not None:
             pc, xc = as_matcher_2d3d(coarse)(view.image)
-            ok["coarse"] = _succeeds(solve_frame(view.name, pc, xc, view.K, config, 0.0), view.T_cam_obj, cm, deg)
-        share = 0.0
-        if pnp_only.T_cam_obj is not None and pnp_only.inliers:
-            inl = ransac_pnp(pts, pix, view.K, config.pnp).inliers  # the same seeded solve: its inlier set
-            share = float(correct[inl].mean()) if inl.any() else 0.0
+            ok["coarse"] = _succeeds(solve_frame(view.name, pc, xc, view.K, config, 0.0).T_cam_obj, view.T_cam_obj,
+                                     cm, deg)
+        share = float(correct[pnp.inliers].mean()) if pnp.ok and pnp.inliers.any() else 0.0
         cause = None if ok["estimated"] else _cause(est, correct, share, config, ok["no-refine"])
         rows.append({"frame": view.name, "matches": int(len(pts)), "correct": int(correct.sum()),
                      "inliers": int(est.inliers), "inliers_correct": share, "cause": cause, "success": ok})

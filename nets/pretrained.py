@@ -92,6 +92,13 @@ def trained_side(weights: str | Path | None = None, kind: str = "matcher") -> in
     return None if side is None else int(side)
 
 
+def build_side(side: int | None, matcher_weights: str | Path | None = None) -> int | None:
+    """The side an object model is built at: `side` where given, else the side its matcher (`matcher_weights`,
+    None: the shipped one) was trained at (`trained_side`); None (the crops' own side) where neither is known.
+    The one default of `onepose reconstruct`, `evaluate-poses` and `demo`."""
+    return side if side is not None else trained_side(matcher_weights)
+
+
 def load_loftr(name: str = "loftr_sfm_tiny", *, verify: bool = True) -> tuple[Any, Any]:
     """Our shipped 2D-2D LoFTR: (`nets.loftr.LoFTR` in eval mode, its `LoFTRConfig`), `load_network("loftr")`.
 

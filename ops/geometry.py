@@ -543,3 +543,28 @@ def pairs_by_rotation(T_cam_obj: Float[np.ndarray, "N 4 4"], min_deg: float, max
     np.fill_diagonal(ok, False)
     i, j = np.nonzero(ok)
     return np.stack([i, j], 1).astype(np.int64)
+
+
+def _squared_reprojection(points_obj, pixels, K, T_cam_obj) -> np.ndarray:
+    """Squared pixel distance [k] (numpy float64) of each point's projection under T_cam_obj from its pixel;
+    inf for a point at or behind the camera."""
+    points_obj = np.asarray(points_obj, np.float64).reshape(-1, 3)
+    pixels = np.asarray(pixels, np.float64).reshape(-1, 2)
+    if len(points_obj) != len(pixels):
+        raise ValueError(f"{len(points_obj)} matched points but {len(pixels)} matched pixels")
+    uv, z = project(np.asarray(K, np.float64), transform_points(np.asarray(T_cam_obj, np.float64), points_obj))
+    return np.where(z > 0, np.sum((uv - pixels) ** 2, axis=-1), np.inf)
+
+
+def reprojection_errors(points_obj: Float[np.ndarray, "k 3"], pixels: Float[np.ndarray, "k 2"],
+                        K: Float[np.ndarray, "3 3"], T_cam_obj: Float[np.ndarray, "4 4"]) -> Float[np.ndarray, " k"]:
+    """Pixel distance `[k]` (float64) between each object point's projection under `T_cam_obj` and its matched
+    pixel; infinite for a point at or behind the camera. The one reprojection error of matches: match
+    correctness (`eval.match_2d3d`), PnP refits and the refinement's check (`ops.pnp`, `pose.estimate`)."""
+    return np.sqrt(_squared_reprojection(points_obj, pixels, K, T_cam_obj))
+
+
+def rms_reprojection_error(points_obj: Float[np.ndarray, "k 3"], pixels: Float[np.ndarray, "k 2"],
+                           K: Float[np.ndarray, "3 3"], T_cam_obj: Float[np.ndarray, "4 4"]) -> float:
+    """Root-mean-square of `reprojection_errors` (px); inf where a point is at or behind the camera."""
+    return float(np.sqrt(np.mean(_squared_reprojection(points_obj, pixels, K, T_cam_obj))))

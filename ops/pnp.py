@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
-from onepose_jax.ops.geometry import axis_angle_to_matrix
+from onepose_jax.ops.geometry import axis_angle_to_matrix, rms_reprojection_error
 
 #: the reference's PnP reprojection thresholds (px) by dataset (SPEC 4)
 PNP_THRESHOLDS = {"onepose": 3.3, "lowtexture": 8.0, "val": 5.0}
@@ -192,18 +192,9 @@ def _solve_magsac(X: np.ndarray, x: np.ndarray, K: np.ndarray, config: PnPConfig
         ok, rvec2, tvec2 = cv2.solvePnP(X[idx] * config.scale, x[idx], K, np.zeros(5), flags=cv2.SOLVEPNP_SQPNP)
         if ok:
             T2 = _pose(cv2.Rodrigues(rvec2)[0], tvec2 / config.scale)
-            if _rms_error(T2, X[idx], x[idx], K) < _rms_error(T, X[idx], x[idx], K):
+            if rms_reprojection_error(X[idx], x[idx], K, T2) < rms_reprojection_error(X[idx], x[idx], K, T):
                 T = T2
     return T, idx
-
-
-def _rms_error(T: np.ndarray, X: np.ndarray, x: np.ndarray, K: np.ndarray) -> float:
-    """RMS reprojection error (px) of matches under a pose; inf where a point is at or behind the camera."""
-    cam = X @ T[:3, :3].T + T[:3, 3]
-    if np.any(cam[:, 2] <= 0):
-        return float("inf")
-    uv = cam[:, :2] / cam[:, 2:] * np.diag(K)[:2] + K[:2, 2]
-    return float(np.sqrt(np.mean(np.sum((uv - x) ** 2, axis=1))))
 
 
 def _collinear(X: np.ndarray, rel: float = 1e-6) -> bool:

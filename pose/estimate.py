@@ -35,7 +35,8 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from onepose_jax.ops.pnp import PnPConfig, RefineConfig, ransac_pnp
+from onepose_jax.ops.geometry import rms_reprojection_error
+from onepose_jax.ops.pnp import PnPConfig, PnPResult, RefineConfig, ransac_pnp
 from onepose_jax.ops.side import check_side
 from onepose_jax.pose.matchers import Matcher2D3D, PerImage, as_matcher_2d3d, resolve_side
 from onepose_jax.pose.query import query_views
@@ -161,10 +162,11 @@ def refine_padded(T0: np.ndarray, points3d: np.ndarray, points2d: np.ndarray, K:
 
 
 def solve_frame(frame: str, pts3d: np.ndarray, pts2d: np.ndarray, K: np.ndarray, config: EstimateConfig,
-                match_seconds: float) -> FrameRecord:
-    """PnP-RANSAC and the optional refinement of one frame's matches -> the frame's record."""
+                match_seconds: float, pnp: PnPResult | None = None) -> FrameRecord:
+    """PnP-RANSAC and the optional refinement of one frame's matches -> the frame's record; `pnp`: the PnP of
+    these matches under `config.pnp` where the caller has it already (its time is then not counted)."""
     t1 = time.perf_counter()
-    pnp = ransac_pnp(pts3d, pts2d, K, config.pnp)
+    pnp = ransac_pnp(pts3d, pts2d, K, config.pnp) if pnp is None else pnp
     t2 = time.perf_counter()
     T, status = pnp.T_cam_obj, pnp.status
     seconds = {"match": match_seconds, "pnp": t2 - t1}
@@ -172,7 +174,7 @@ def solve_frame(frame: str, pts3d: np.ndarray, pts2d: np.ndarray, K: np.ndarray,
     if pnp.ok and config.refine and pnp.inliers.sum() >= 3:
         X, x = pts3d[pnp.inliers], pts2d[pnp.inliers]
         T_ref, _ = refine_padded(pnp.T_cam_obj, X, x, K, config.refine_config)
-        before, after = inlier_error(pnp.T_cam_obj, X, x, K), inlier_error(T_ref, X, x, K)
+        before, after = rms_reprojection_error(X, x, K, pnp.T_cam_obj), rms_reprojection_error(X, x, K, T_ref)
         # the refinement never leaves a pose with a larger error than PnP's (a float32 solve can end there)
         if np.isfinite(after) and after <= before:
             T = T_ref
@@ -183,18 +185,6 @@ def solve_frame(frame: str, pts3d: np.ndarray, pts2d: np.ndarray, K: np.ndarray,
 
 def _finite(v: float) -> float | None:
     return v if np.isfinite(v) else None
-
-
-def inlier_error(T: np.ndarray, points3d: np.ndarray, points2d: np.ndarray, K: np.ndarray) -> float:
-    """Root-mean-square reprojection error (px, float64) of matches under a pose; inf where a point is at or
-    behind the camera."""
-    from onepose_jax.ops.geometry import project, transform_points
-
-    uv, z = project(np.asarray(K, np.float64), transform_points(np.asarray(T, np.float64),
-                                                                 np.asarray(points3d, np.float64)))
-    if np.any(z <= 0):
-        return float("inf")
-    return float(np.sqrt(np.mean(np.sum((uv - np.asarray(points2d, np.float64)) ** 2, axis=-1))))
 
 
 def _warm_refine(K: np.ndarray, config: RefineConfig) -> None:
@@ -238,7 +228,7 @@ def estimate_sequence(match: Matcher2D3D | PerImage, seq_dir: str | Path, config
     frame by frame (a frame without a first pose of its own takes the previous frame's).
     """
     match = as_matcher_2d3d(match)
-    side = resolve_side(getattr(match, "side", None), config.side)
+    side = resolve_side(match.side, config.side)
     views = list(query_views(seq_dir, side))
     matches: list[tuple[np.ndarray, np.ndarray, float]] = []
     if warmup and views and config.refine:
@@ -281,7 +271,7 @@ def estimate_sequence_detect(match: Matcher2D3D | PerImage, seq_dir: str | Path,
     from onepose_jax.pose.detect import track_box
 
     match = as_matcher_2d3d(match)
-    side = resolve_side(getattr(match, "side", None), config.side)
+    side = resolve_side(match.side, config.side)
     names, paths, K_full = read_full_frames(seq_dir)
 
     def gray(i: int) -> np.ndarray:

@@ -177,8 +177,8 @@ class NetMatcher2D3D:
             raise ValueError(f"the matcher needs grayscale images [B, H, W] with sides multiple of 8, "
                              f"got {images.shape}")
         if self.side is not None and images.shape[1:] != (self.side, self.side):
-            resolve_side(self.side, images.shape[1] if images.shape[1] == images.shape[2] else -1,
-                         f"a query of {images.shape[2]}x{images.shape[1]} px: its side")
+            raise ValueError(f"a query of {images.shape[2]}x{images.shape[1]} px for an object model of side "
+                             f"{self.side}: queries are square crops at the model's side (`resolve_side`)")
 
     def __call__(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         image = np.asarray(image)

@@ -1,6 +1,5 @@
 """Test-wide settings: float32 at highest matmul precision, where the parity fixtures live, a shared rendered capture."""
 
-import dataclasses
 import os
 from pathlib import Path
 
@@ -58,14 +57,10 @@ def cereal_capture(tmp_path_factory) -> Path:
 
     Shared by the LoFTR pair and matching-quality tests, so the object is rendered once per session.
     """
-    from onepose_jax.data.synth import PRESETS, load_bundled, render_capture
+    from ._captures import render_cereal
 
-    spec = next(o.spec for o in load_bundled().objects if o.spec.name == "cereal")
-    cfg = dataclasses.replace(PRESETS["tiny"], frames=16, test_frames=None, full_size=(200, 150), crop_size=96,
-                              degrade=0.0)
-    out = tmp_path_factory.mktemp("cap") / "0002-cereal"
-    render_capture(spec, out, seed=3, config=cfg)
-    return out
+    return render_cereal(tmp_path_factory.mktemp("cap") / "0002-cereal", 3, frames=16, test_frames=None,
+                         full_size=(200, 150), crop_size=96, degrade=0.0)
 
 
 def pytest_collection_modifyitems(config, items):

@@ -1,6 +1,5 @@
 """Fixtures of the pose-estimation tests (test_estimate, test_detect)."""
 
-import dataclasses
 
 import pytest
 
@@ -9,10 +8,7 @@ import pytest
 def capture(tmp_path_factory):
     """A small rendered object (cereal): 6 reference and 3 test frames, 128 px crops, 160 x 128 full frames;
     read-only, rendered once per session (worker)."""
-    from onepose_jax.data.synth import PRESETS, load_bundled, render_capture
+    from .._captures import render_cereal
 
-    spec = next(o.spec for o in load_bundled().objects if o.spec.name == "cereal")
-    cfg = dataclasses.replace(PRESETS["tiny"], frames=6, test_frames=3, crop_size=128, full_size=(160, 128))
-    out = tmp_path_factory.mktemp("est") / "0002-cereal-textured"
-    render_capture(spec, out, seed=2, config=cfg)
-    return out
+    return render_cereal(tmp_path_factory.mktemp("est") / "0002-cereal-textured", 2, frames=6, test_frames=3,
+                         crop_size=128, full_size=(160, 128))

@@ -235,15 +235,10 @@ def test_two_sequences_of_one_key_are_refused(capture, tmp_path):
 @pytest.fixture(scope="module")
 def capture_512(tmp_path_factory):
     """The cereal rendered with 512 px crops (the OnePose layout's own size): 6 reference and 3 test frames."""
-    import dataclasses
+    from .._captures import render_cereal
 
-    from onepose_jax.data.synth import PRESETS, load_bundled, render_capture
-
-    spec = next(o.spec for o in load_bundled().objects if o.spec.name == "cereal")
-    cfg = dataclasses.replace(PRESETS["tiny"], frames=6, test_frames=3, crop_size=512, full_size=(320, 256))
-    out = tmp_path_factory.mktemp("est512") / "0002-cereal-textured"
-    render_capture(spec, out, seed=2, config=cfg)
-    return out
+    return render_cereal(tmp_path_factory.mktemp("est512") / "0002-cereal-textured", 2, frames=6, test_frames=3,
+                         crop_size=512, full_size=(320, 256))
 
 
 @pytest.mark.slow

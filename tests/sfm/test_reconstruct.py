@@ -1,7 +1,6 @@
 """`onepose reconstruct` end to end on a small rendered object: a model whose points lie on the true surface, the
 files the docs promise, stages skipped on rerun (a killed run resumes), and bad captures named in one line."""
 
-import dataclasses
 import functools
 import json
 import os
@@ -24,13 +23,10 @@ ARGS = [*COMMON, "--side", "128"]
 @pytest.fixture(scope="module")
 def small_capture(tmp_path_factory):
     """8 reference views 45 degrees apart of 'cereal' at 128 px (and its rendered depth, to check the points)."""
-    from onepose_jax.data.synth import PRESETS, load_bundled, render_capture
+    from .._captures import render_cereal
 
-    spec = next(o.spec for o in load_bundled().objects if o.spec.name == "cereal")
-    cfg = dataclasses.replace(PRESETS["tiny"], frames=8, test_frames=2, crop_size=128, full_size=(160, 128))
-    out = tmp_path_factory.mktemp("sfm") / "0002-cereal"
-    render_capture(spec, out, seed=1, config=cfg)
-    return out
+    return render_cereal(tmp_path_factory.mktemp("sfm") / "0002-cereal", 1, frames=8, test_frames=2, crop_size=128,
+                         full_size=(160, 128))
 
 
 @pytest.fixture(scope="module")
